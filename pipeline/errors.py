@@ -1,0 +1,25 @@
+"""The project's exception hierarchy: one base, one subclass per kind of boundary."""
+
+
+class StereoDistanceError(Exception):
+    """Base of every error the CLI reports as one line (no traceback)."""
+
+
+class ConfigError(StereoDistanceError):
+    """Bad options or configuration file."""
+
+
+class CalibrationError(StereoDistanceError):
+    """A calibration file that is missing, malformed, or does not fit the video."""
+
+
+class SourceError(StereoDistanceError):
+    """A video, image folder or camera that cannot be opened or read."""
+
+
+class DetectorError(StereoDistanceError):
+    """A detector that cannot be created or run."""
+
+
+class OutputError(StereoDistanceError):
+    """An output path that cannot be written."""

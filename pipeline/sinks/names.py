@@ -1,0 +1,20 @@
+"""Rerun entity paths and MCAP topic names, in one place so viewers and tests agree."""
+
+# rerun
+ENTITY_WORLD = "world"
+ENTITY_CAMERA = "world/camera"  # pinhole + rectified left image + person boxes
+ENTITY_IMAGE = "world/camera/image"
+ENTITY_BOXES = "world/camera/image/people"
+ENTITY_DEPTH = "world/camera/depth"
+ENTITY_DISPARITY = "disparity"
+ENTITY_PEOPLE_3D = "world/people"
+ENTITY_DISTANCE = "distance"  # distance/track_<id>/{raw,smoothed}
+ENTITY_SYNC = "sync/residual_ms"
+ENTITY_TIMING = "timing"  # timing/<stage> milliseconds
+
+# MCAP topics (Foxglove schemas, JSON encoding)
+TOPIC_IMAGE = "/camera/left/image"
+TOPIC_CALIBRATION = "/camera/left/calibration"
+TOPIC_ANNOTATIONS = "/camera/left/annotations"
+TOPIC_SCENE = "/scene/people"
+TOPIC_TRACKS = "/tracks"
