@@ -1,0 +1,50 @@
+"""Person detectors behind one protocol, created by name from a registry.
+
+    create("hog", upscale=1.5)(image) -> list[Detection]
+
+Each module registers a factory with `@register(name)`; heavy imports stay inside factories.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any
+
+from detectors.base import Detector
+from pipeline.errors import DetectorError
+
+_FACTORIES: dict[str, Callable[..., Detector]] = {}
+_MODULES = ("detectors.hog", "detectors.boxes")
+
+
+def register(name: str) -> Callable[[Callable[..., Detector]], Callable[..., Detector]]:
+    def decorate(factory: Callable[..., Detector]) -> Callable[..., Detector]:
+        _FACTORIES[name] = factory
+        return factory
+
+    return decorate
+
+
+def _load() -> None:
+    for module in _MODULES:
+        importlib.import_module(module)
+
+
+def available() -> list[str]:
+    _load()
+    return sorted(_FACTORIES)
+
+
+def create(name: str, **options: Any) -> Detector:
+    """The detector called `name`; unknown names and options are DetectorErrors listing the valid ones."""
+    _load()
+    if name not in _FACTORIES:
+        raise DetectorError(f"unknown detector {name!r}; available: {', '.join(sorted(_FACTORIES))}")
+    try:
+        return _FACTORIES[name](**options)
+    except TypeError as e:
+        raise DetectorError(f"detector {name!r}: bad options ({e})") from None
+
+
+__all__ = ["Detector", "available", "create", "register"]

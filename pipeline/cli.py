@@ -1,0 +1,213 @@
+"""The `stereo-distance` command line: `run` and `demo`.
+
+Errors the user can fix (bad files, sizes, options) print one line, `stereo-distance: error: …`,
+and exit 2; an interrupted run exits 130 after closing its outputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+from pathlib import Path
+
+from pipeline.config import Config, load_config, override
+from pipeline.errors import ConfigError, StereoDistanceError
+
+EXIT_ERROR = 2
+EXIT_INTERRUPTED = 130
+SAMPLE_DIR_NAME = Path("recordings") / "sample"
+
+
+def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("pipeline")
+    g.add_argument("--config", type=Path, help="TOML file of stage settings (see README); flags override it")
+    g.add_argument("--detector", help="person detector: hog (default) or boxes")
+    g.add_argument("--boxes", type=Path, help="JSONL boxes to replay with --detector boxes")
+    g.add_argument("--min-person-px", type=float, help="smallest person height (px) the hog detector looks for")
+    g.add_argument("--disparity", choices=("sgbm", "bm"), help="matcher (default sgbm)")
+    g.add_argument("--sgbm-mode", choices=("sgbm", "3way", "hh", "hh4"), help="SGBM variant (default sgbm)")
+    g.add_argument("--num-disparities", type=int, help="disparity search range (multiple of 16; default from --min-distance)")
+    g.add_argument("--min-distance", type=float, help="nearest distance (m) the disparity range must cover (default 2)")
+    g.add_argument("--statistic", choices=("refined", "median", "mean", "percentile", "min", "max"),
+                   help="box disparity statistic (default refined)")
+    g.add_argument("--percentile", type=float, help="percentile for --statistic percentile")
+    g.add_argument("--shrink", type=float, help="central fraction of the box used for ranging (default 0.5)")
+    g.add_argument("--max-distance", type=float, help="drop people farther than this (m, default 80)")
+    g.add_argument("--offset-ms", type=float, help="add this to the right stream's timestamps before pairing")
+    g.add_argument("--tolerance-ms", type=float, help="max pairing residual (default half a frame period)")
+
+
+def _add_output_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("outputs")
+    g.add_argument("--rrd", type=Path, help="write a rerun recording (.rrd)")
+    g.add_argument("--spawn", action="store_true", help="stream to a local rerun viewer")
+    g.add_argument("--connect", metavar="URL", help="stream to a running rerun viewer (gRPC URL)")
+    g.add_argument("--mcap", type=Path, help="write an MCAP file (Foxglove schemas)")
+    g.add_argument("--jsonl", type=Path, help="write one JSON line per processed pair")
+    g.add_argument("--image-every", type=int, help="log the image every N frames (default 1)")
+    g.add_argument("--depth-every", type=int, help="log depth/disparity to rerun every N frames (default 5)")
+    g.add_argument("--max-frames", type=int, help="stop after N pairs")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="stereo-distance", description="How far people are from a stereo camera."
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="log details (and tracebacks)")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="process a stereo recording")
+    run.add_argument("left", nargs="?", help="left video, image folder or quoted glob")
+    run.add_argument("right", nargs="?", help="right video, image folder or quoted glob")
+    run.add_argument("--sbs", metavar="VIDEO", help="one side-by-side stereo video instead of LEFT RIGHT")
+    run.add_argument("--calib", required=True, help="calibration: OpenCV YAML/XML, intrinsics.yml,extrinsics.yml, or KITTI .txt")
+    run.add_argument("--fps", type=float, help="frame rate of image folders without timestamps.txt (or to override a video's)")
+    _add_pipeline_options(run)
+    _add_output_options(run)
+
+    demo = sub.add_parser("demo", help="run everything on the bundled sample recording")
+    demo.add_argument("--out", type=Path, default=Path("stereo-distance-out") / "demo",
+                      help="output folder (default ./stereo-distance-out/demo)")
+    demo.add_argument("--sample", type=Path, help="sample folder (default: the bundled recordings/sample)")
+    _add_pipeline_options(demo)
+    demo.add_argument("--max-frames", type=int, help="stop after N pairs")
+    demo.add_argument("--spawn", action="store_true", help="also stream to a local rerun viewer")
+    demo.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    cfg = load_config(args.config)
+    detector = cfg.detector
+    options = dict(detector.options)
+    name = args.detector or detector.name
+    if args.boxes is not None:
+        if args.detector not in (None, "boxes"):
+            raise ConfigError(f"--boxes replays boxes; it cannot be combined with --detector {args.detector}")
+        name = "boxes"
+        options["path"] = str(args.boxes)
+    if args.min_person_px is not None:
+        options["min_height_px"] = args.min_person_px
+    output = cfg.output
+    if hasattr(args, "image_every"):
+        output = override(output, image_every=args.image_every, depth_every=args.depth_every)
+    return dataclasses.replace(
+        cfg,
+        detector=dataclasses.replace(detector, name=name, options=options),
+        disparity=override(
+            cfg.disparity,
+            method=args.disparity,
+            mode=args.sgbm_mode,
+            num_disparities=args.num_disparities,
+            min_distance_m=args.min_distance,
+        ),
+        ranging=override(
+            cfg.ranging,
+            statistic=args.statistic,
+            percentile=args.percentile,
+            shrink=args.shrink,
+            max_distance_m=args.max_distance,
+        ),
+        pairing=override(cfg.pairing, offset_ms=args.offset_ms, tolerance_ms=args.tolerance_ms),
+        output=output,
+    )
+
+
+def find_sample(explicit: Path | None) -> Path:
+    """The bundled sample: next to the source tree (editable install) or under the working dir."""
+    candidates = [explicit] if explicit else [
+        Path(__file__).resolve().parents[1] / SAMPLE_DIR_NAME,
+        Path.cwd() / SAMPLE_DIR_NAME,
+    ]
+    for c in candidates:
+        if c is not None and (c / "calib.yaml").is_file():
+            return c
+    where = explicit or candidates[0]
+    raise ConfigError(f"{where}: no bundled sample here (expected calib.yaml, left.mp4, right.mp4); pass --sample DIR")
+
+
+def _command_run(args: argparse.Namespace) -> int:
+    from pipeline.run import RunSpec, run
+
+    if args.sbs:
+        if args.left or args.right:
+            raise ConfigError("give either LEFT RIGHT or --sbs VIDEO, not both")
+        left, right = args.sbs, None
+    else:
+        if not (args.left and args.right):
+            raise ConfigError("need LEFT and RIGHT recordings (or --sbs VIDEO)")
+        left, right = args.left, args.right
+    spec = RunSpec(
+        left=left,
+        right=right,
+        calib=args.calib,
+        config=config_from_args(args),
+        fps=args.fps,
+        rrd=args.rrd,
+        spawn=args.spawn,
+        connect=args.connect,
+        mcap=args.mcap,
+        jsonl=args.jsonl,
+        max_frames=args.max_frames,
+        progress=sys.stderr.isatty() and not args.no_progress,
+    )
+    summary = run(spec)
+    for line in summary.lines():
+        print(line)
+    return EXIT_INTERRUPTED if summary.interrupted else 0
+
+
+def _command_demo(args: argparse.Namespace) -> int:
+    from pipeline.run import RunSpec, run
+
+    sample = find_sample(args.sample)
+    out = args.out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"{out}: cannot create output folder ({e.strerror})") from None
+    args.image_every = args.depth_every = None
+    spec = RunSpec(
+        left=str(sample / "left.mp4"),
+        right=str(sample / "right.mp4"),
+        calib=str(sample / "calib.yaml"),
+        config=config_from_args(args),
+        rrd=out / "demo.rrd",
+        spawn=args.spawn,
+        mcap=out / "demo.mcap",
+        jsonl=out / "demo.jsonl",
+        max_frames=args.max_frames,
+        progress=sys.stderr.isatty() and not args.no_progress,
+    )
+    summary = run(spec)
+    for line in summary.lines():
+        print(line)
+    print(f"outputs in {out}/: demo.rrd, demo.mcap, demo.jsonl")
+    print(f"open the recording with:  rerun {out / 'demo.rrd'}")
+    print(f"or load {out / 'demo.mcap'} in Foxglove")
+    return EXIT_INTERRUPTED if summary.interrupted else 0
+
+
+COMMANDS = {"run": _command_run, "demo": _command_demo}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="stereo-distance: %(levelname)s: %(message)s",
+    )
+    try:
+        return COMMANDS[args.command](args)
+    except StereoDistanceError as e:
+        if args.verbose:
+            logging.exception("details")
+        print(f"stereo-distance: error: {e}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("stereo-distance: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED

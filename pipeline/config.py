@@ -1,0 +1,206 @@
+"""Per-stage settings as frozen dataclasses, validated on construction, loadable from TOML.
+
+A TOML file mirrors `Config`: one table per stage (`[disparity]`, `[ranging]`, …). Unknown keys
+are errors, so a typo never silently falls back to a default. CLI flags override the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import ConfigError
+
+
+def _check(condition: bool, message: str) -> None:
+    if not condition:
+        raise ConfigError(message)
+
+
+@dataclass(frozen=True, slots=True)
+class DisparityConfig:
+    """`num_disparities = 0` picks the range from the rig and `min_distance_m`."""
+
+    method: str = "sgbm"  # sgbm | bm
+    mode: str = "sgbm"  # for SGBM: sgbm | 3way | hh | hh4
+    block_size: int = 5
+    num_disparities: int = 0
+    min_distance_m: float = 2.0
+    uniqueness_ratio: int = 10
+    speckle_window: int = 100
+    speckle_range: int = 2
+    disp12_max_diff: int = 1
+
+    def __post_init__(self) -> None:
+        _check(self.method in ("sgbm", "bm"), f"disparity.method: expected sgbm or bm, got {self.method!r}")
+        _check(
+            self.mode in ("sgbm", "3way", "hh", "hh4"),
+            f"disparity.mode: expected sgbm, 3way, hh or hh4, got {self.mode!r}",
+        )
+        _check(
+            self.block_size % 2 == 1 and 1 <= self.block_size <= 51,
+            f"disparity.block_size: expected an odd number in 1..51, got {self.block_size}",
+        )
+        _check(
+            self.num_disparities >= 0 and self.num_disparities % 16 == 0,
+            f"disparity.num_disparities: expected 0 (auto) or a positive multiple of 16, got {self.num_disparities}",
+        )
+        _check(self.min_distance_m > 0, f"disparity.min_distance_m: expected > 0, got {self.min_distance_m}")
+
+
+@dataclass(frozen=True, slots=True)
+class RangingConfig:
+    """How a box becomes a 3D point.
+
+    `statistic` reduces the valid disparities of the central `shrink` part of the box: `refined`
+    (median, then sub-pixel matching of the person's own pixels), `median`, `mean`, `percentile`
+    (with `percentile`), or `min`/`max` (nearest/farthest surface would be `max`/`min` disparity).
+    """
+
+    statistic: str = "refined"
+    percentile: float = 50.0
+    shrink: float = 0.5
+    min_valid_fraction: float = 0.2
+    min_valid_pixels: int = 12
+    min_distance_m: float = 0.5
+    max_distance_m: float = 80.0
+    sigma_disparity_px: float = 0.25
+    body_offset_m: float = 0.15
+
+    def __post_init__(self) -> None:
+        _check(
+            self.statistic in ("refined", "median", "mean", "percentile", "min", "max"),
+            f"ranging.statistic: expected refined, median, mean, percentile, min or max, got {self.statistic!r}",
+        )
+        _check(0 <= self.percentile <= 100, f"ranging.percentile: expected 0..100, got {self.percentile}")
+        _check(0 < self.shrink <= 1, f"ranging.shrink: expected a fraction in (0, 1], got {self.shrink}")
+        _check(
+            0 <= self.min_valid_fraction <= 1,
+            f"ranging.min_valid_fraction: expected 0..1, got {self.min_valid_fraction}",
+        )
+        _check(
+            0 < self.min_distance_m < self.max_distance_m,
+            f"ranging: expected 0 < min_distance_m < max_distance_m, got {self.min_distance_m}, {self.max_distance_m}",
+        )
+        _check(self.sigma_disparity_px > 0, f"ranging.sigma_disparity_px: expected > 0, got {self.sigma_disparity_px}")
+        _check(self.body_offset_m >= 0, f"ranging.body_offset_m: expected >= 0, got {self.body_offset_m}")
+
+
+@dataclass(frozen=True, slots=True)
+class TrackingConfig:
+    """Constant-velocity Kalman tracks; `gate` is a chi-square bound on the 3-D Mahalanobis distance."""
+
+    min_hits: int = 3
+    max_age_s: float = 1.0
+    gate: float = 16.0
+    accel_sigma_mps2: float = 2.0
+    lateral_sigma_px: float = 2.0
+
+    def __post_init__(self) -> None:
+        _check(self.min_hits >= 1, f"tracking.min_hits: expected >= 1, got {self.min_hits}")
+        _check(self.max_age_s > 0, f"tracking.max_age_s: expected > 0, got {self.max_age_s}")
+        _check(self.gate > 0, f"tracking.gate: expected > 0, got {self.gate}")
+        _check(self.accel_sigma_mps2 > 0, f"tracking.accel_sigma_mps2: expected > 0, got {self.accel_sigma_mps2}")
+
+
+@dataclass(frozen=True, slots=True)
+class DetectorConfig:
+    """`options` go to the detector's factory (e.g. `upscale` for hog, `path` for boxes)."""
+
+    name: str = "hog"
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class PairingConfig:
+    """`tolerance_ms = 0` means half the left stream's frame period."""
+
+    offset_ms: float = 0.0
+    tolerance_ms: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check(self.tolerance_ms >= 0, f"pairing.tolerance_ms: expected >= 0, got {self.tolerance_ms}")
+
+
+@dataclass(frozen=True, slots=True)
+class OutputConfig:
+    image_every: int = 1
+    depth_every: int = 5
+    jpeg_quality: int = 80
+
+    def __post_init__(self) -> None:
+        _check(self.image_every >= 1, f"output.image_every: expected >= 1, got {self.image_every}")
+        _check(self.depth_every >= 1, f"output.depth_every: expected >= 1, got {self.depth_every}")
+        _check(1 <= self.jpeg_quality <= 100, f"output.jpeg_quality: expected 1..100, got {self.jpeg_quality}")
+
+
+@dataclass(frozen=True, slots=True)
+class Config:
+    pairing: PairingConfig = field(default_factory=PairingConfig)
+    disparity: DisparityConfig = field(default_factory=DisparityConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    ranging: RangingConfig = field(default_factory=RangingConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+
+def _coerce(value: Any, annotation: Any, where: str) -> Any:
+    """Check a TOML value against a field's type; ints are accepted where floats are expected."""
+    if dataclasses.is_dataclass(annotation):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
+        return from_dict(annotation, value, where)
+    if typing.get_origin(annotation) is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
+        return value
+    is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    ok = {
+        bool: isinstance(value, bool),
+        int: is_number and isinstance(value, int),
+        float: is_number,
+        str: isinstance(value, str),
+    }.get(annotation, True)
+    if not ok:
+        raise ConfigError(f"{where}: expected {annotation.__name__}, got {value!r}")
+    return float(value) if annotation is float else value
+
+
+def from_dict(cls: type, data: dict[str, Any], where: str = "config") -> Any:
+    """Build dataclass `cls` from a (nested) dict, rejecting unknown keys."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; expected one of {', '.join(sorted(names))}")
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def load_config(path: Path | None) -> Config:
+    """The defaults, overlaid with a TOML file when one is given."""
+    if path is None:
+        return Config()
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
+    try:
+        return from_dict(Config, data, where=str(path))
+    except TypeError as e:  # a wrong-typed nested value the dataclass itself rejected
+        raise ConfigError(f"{path}: {e}") from None
+
+
+def override(config: Any, **changes: Any) -> Any:
+    """`dataclasses.replace` that ignores None (an absent CLI flag) and re-validates."""
+    changes = {k: v for k, v in changes.items() if v is not None}
+    return dataclasses.replace(config, **changes) if changes else config

@@ -1,0 +1,139 @@
+"""Person boxes + disparity (+ the rectified grey pair) → `Observation`s with a 3D body centre.
+
+What `position_m` means: the centre of the person's body, in the rectified left camera frame. Stereo
+sees the visible surface, so the box centre pixel is back-projected at the surface depth and then
+moved `body_offset_m` further along its viewing ray (about half a torso's depth). KITTI's labels,
+for instance, place people at the centre of their 3D box, not on their skin.
+
+The disparity of a box is a robust statistic of the valid pixels in its central part (`shrink`
+of the width and height, which keeps out most of the background beside arms and between legs).
+`refined` starts from that median and then aligns the person's own pixels (those whose disparity
+agrees with it) between left and right by a few Gauss–Newton steps of a 1-D shift, which removes
+most of SGBM's sub-pixel bias.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from pipeline.config import RangingConfig
+from pipeline.types import Detection, Disparity, Observation, StereoRig
+
+_REFINE_STEPS = 6
+_REFINE_MAX_SHIFT_PX = 1.5  # a refinement that wanders further than this is not trusted
+
+
+def _central(box: tuple[float, float, float, float], shrink: float, shape: tuple[int, int]) -> tuple[slice, slice]:
+    x1, y1, x2, y2 = box
+    cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
+    hw, hh = (x2 - x1) * shrink / 2, (y2 - y1) * shrink / 2
+    h, w = shape
+    c0, c1 = max(0, int(round(cx - hw))), min(w, int(round(cx + hw)) + 1)
+    r0, r1 = max(0, int(round(cy - hh))), min(h, int(round(cy + hh)) + 1)
+    return slice(r0, r1), slice(c0, c1)
+
+
+def box_disparity(box: tuple[float, float, float, float], disparity: Disparity, config: RangingConfig) -> float | None:
+    """The box's disparity by `config.statistic` (before refinement), None if too few valid pixels."""
+    rows, cols = _central(box, config.shrink, disparity.values_px.shape)
+    patch = disparity.values_px[rows, cols]
+    values = patch[~np.isnan(patch)]
+    if values.size < config.min_valid_pixels or values.size < config.min_valid_fraction * max(1, patch.size):
+        return None
+    statistic = config.statistic
+    if statistic in ("median", "refined"):
+        return float(np.median(values))
+    if statistic == "mean":
+        return float(values.mean())
+    if statistic == "percentile":
+        return float(np.percentile(values, config.percentile))
+    return float(values.min() if statistic == "min" else values.max())
+
+
+def refine_disparity(
+    box: tuple[float, float, float, float],
+    d0: float,
+    disparity: Disparity,
+    left_grey: np.ndarray,
+    right_grey: np.ndarray,
+    config: RangingConfig,
+) -> float:
+    """Sub-pixel disparity of the person's pixels: minimise Σ(L(x) − R(x − d))² near `d0`.
+
+    The pixels used are those of the central region whose SGBM disparity is within max(1, 8 %) of
+    `d0` (the person, not what is behind them) and that have image gradient to align on.
+    """
+    rows, cols = _central(box, config.shrink, disparity.values_px.shape)
+    d_patch = disparity.values_px[rows, cols]
+    with np.errstate(invalid="ignore"):
+        mask = np.abs(d_patch - d0) <= max(1.0, 0.08 * d0)
+    if np.count_nonzero(mask) < config.min_valid_pixels:
+        return d0
+    h, w = left_grey.shape
+    ys, xs = np.nonzero(mask)
+    ys = (ys + rows.start).astype(np.float32)
+    xs = (xs + cols.start).astype(np.float32)
+    left = left_grey[ys.astype(np.intp), xs.astype(np.intp)].astype(np.float32)
+    right_f = right_grey.astype(np.float32) if right_grey.dtype != np.float32 else right_grey
+    grad = cv2.Sobel(right_f, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
+    left_zm = left - left.mean()
+    d = d0
+    for _ in range(_REFINE_STEPS):
+        sx = (xs - d).reshape(1, -1)
+        if sx.min() < 0 or sx.max() > w - 1:
+            return d0
+        sy = ys.reshape(1, -1)
+        r = cv2.remap(right_f, sx, sy, cv2.INTER_LINEAR).ravel()
+        g = cv2.remap(grad, sx, sy, cv2.INTER_LINEAR).ravel()
+        e = left_zm - (r - r.mean())
+        gg = float(np.dot(g, g))
+        if gg < 1e-6 * g.size:
+            return d0
+        step = -float(np.dot(e, g)) / gg
+        d -= step  # R(x − d − δ) ≈ R(x − d) − δ·R'(x − d); solve e ≈ −δ·R' for δ, then d ← d + δ
+        if abs(d - d0) > _REFINE_MAX_SHIFT_PX:
+            return d0
+        if abs(step) < 1e-3:
+            break
+    return d
+
+
+def locate(
+    detections: list[Detection],
+    disparity: Disparity,
+    rig: StereoRig,
+    config: RangingConfig,
+    left_grey: np.ndarray | None = None,
+    right_grey: np.ndarray | None = None,
+) -> list[Observation]:
+    """One Observation per detection, in order; `position_m` None when the box cannot be ranged.
+
+    `left_grey`/`right_grey` (rectified uint8) are needed for the `refined` statistic only.
+    """
+    observations = []
+    for det in detections:
+        d = box_disparity(det.xyxy_px, disparity, config)
+        if d is not None and config.statistic == "refined" and left_grey is not None and right_grey is not None:
+            d = refine_disparity(det.xyxy_px, d, disparity, left_grey, right_grey, config)
+        z = rig.depth_m(d) if d is not None else math.inf
+        if d is None or not (config.min_distance_m <= z <= config.max_distance_m):
+            observations.append(Observation(det, disparity_px=d))
+            continue
+        u, v = det.centre_px
+        surface = np.array(rig.backproject(u, v, z))
+        ray_length = float(np.linalg.norm(surface))
+        centre = surface * (1.0 + config.body_offset_m / ray_length)
+        # σZ = Z²·σd/(f·B) is the depth error; the body offset is a model, not a measurement
+        sigma = z * z * config.sigma_disparity_px / (rig.focal_px * rig.baseline_m)
+        observations.append(
+            Observation(
+                det,
+                disparity_px=d,
+                position_m=(float(centre[0]), float(centre[1]), float(centre[2])),
+                sigma_m=float(sigma),
+            )
+        )
+    return observations

@@ -1,0 +1,59 @@
+"""Raw stereo pair → rectified pair, with maps computed once and one `remap` per image."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from pipeline.calibration import AnyCalibration, Calibration
+from pipeline.types import StereoFrame, StereoRig
+
+
+class Rectifier:
+    """`stereoRectify` + `initUndistortRectifyMap` once (fixed-point maps); `__call__` per frame.
+
+    For a calibration of already-rectified images it passes frames through untouched.
+    `alpha = 0` keeps only valid pixels (no black borders for the matcher to trip on).
+    """
+
+    def __init__(self, calibration: AnyCalibration, size: tuple[int, int], alpha: float = 0.0) -> None:
+        self._maps: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
+        if not isinstance(calibration, Calibration):
+            self.rig = calibration.rig(size)
+            return
+        c = calibration
+        R1, R2, P1, P2, _Q, _roi1, _roi2 = cv2.stereoRectify(
+            c.K1, c.D1, c.K2, c.D2, size, c.R, c.T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha
+        )
+        self.R1, self.R2, self.P1, self.P2 = R1, R2, P1, P2
+        self._maps = (
+            cv2.initUndistortRectifyMap(c.K1, c.D1, R1, P1, size, cv2.CV_16SC2),
+            cv2.initUndistortRectifyMap(c.K2, c.D2, R2, P2, size, cv2.CV_16SC2),
+        )
+        f = float(P1[0, 0])
+        self.rig = StereoRig(
+            focal_px=f,
+            cx_px=float(P1[0, 2]),
+            cy_px=float(P1[1, 2]),
+            baseline_m=float(abs(P2[0, 3]) / f),
+            width_px=size[0],
+            height_px=size[1],
+            disparity_offset_px=float(P2[0, 2] - P1[0, 2]),
+        )
+
+    @property
+    def passthrough(self) -> bool:
+        return self._maps is None
+
+    def __call__(self, frame: StereoFrame) -> StereoFrame:
+        if self._maps is None or frame.rectified:
+            return frame
+        (lx, ly), (rx, ry) = self._maps
+        return StereoFrame(
+            index=frame.index,
+            timestamp_ns=frame.timestamp_ns,
+            left=cv2.remap(frame.left, lx, ly, cv2.INTER_LINEAR),
+            right=cv2.remap(frame.right, rx, ry, cv2.INTER_LINEAR),
+            sync_residual_ns=frame.sync_residual_ns,
+            rectified=True,
+        )

@@ -1,0 +1,257 @@
+"""A recording spec → sources, stages and sinks wired around `process`, and a run summary.
+
+Outputs are opened before the first frame is read, so an unwritable path fails at once. Every
+sink is closed through one ExitStack whatever happens: end of input, an error, Ctrl-C, SIGTERM.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import signal
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import detectors
+from pipeline.calibration import check_size, load_calibration
+from pipeline.config import Config
+from pipeline.disparity import DisparityMatcher
+from pipeline.errors import OutputError, SourceError
+from pipeline.process import Stages, process
+from pipeline.rectify import Rectifier
+from pipeline.sinks.base import Sink
+from pipeline.sources import SideBySideSource, open_source
+from pipeline.sync import PairingStats, TimestampPairer, default_tolerance_ns, pair_hardware
+from pipeline.tracking import Tracker
+from pipeline.types import FrameResult
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class RunSpec:
+    """One recording and where its outputs go. `right` is None for a side-by-side `left`."""
+
+    left: str
+    right: str | None
+    calib: str
+    config: Config = field(default_factory=Config)
+    fps: float | None = None
+    rrd: Path | None = None
+    spawn: bool = False
+    connect: str | None = None
+    mcap: Path | None = None
+    jsonl: Path | None = None
+    max_frames: int | None = None
+    progress: bool = False
+
+
+@dataclass(slots=True)
+class Summary:
+    frames_left: int = 0
+    frames_right: int = 0
+    skipped_left: int = 0
+    skipped_right: int = 0
+    processed: int = 0
+    people: int = 0
+    ranged: int = 0
+    tracks: int = 0
+    interrupted: bool = False
+    wall_s: float = 0.0
+    pairing: PairingStats = field(default_factory=PairingStats)
+    stage_ms: dict[str, float] = field(default_factory=dict)
+
+    def add(self, result: FrameResult, sink_ms: dict[str, float]) -> None:
+        self.processed += 1
+        self.people += len(result.people)
+        self.ranged += sum(1 for p in result.people if p.observation.position_m is not None)
+        for name, ms in (result.timings_ms | sink_ms).items():
+            self.stage_ms[name] = self.stage_ms.get(name, 0.0) + ms
+
+    def lines(self) -> list[str]:
+        p = self.pairing
+        n = max(1, self.processed)
+        out = [
+            f"frames read: left {self.frames_left}, right {self.frames_right}; "
+            f"corrupt skipped: left {self.skipped_left}, right {self.skipped_right}",
+            f"pairs processed: {self.processed} (offset {p.offset_ns / 1e6:+.1f} ms, tolerance {p.tolerance_ns / 1e6:.1f} ms; "
+            f"unpaired: left {p.dropped_left}, right {p.dropped_right})",
+            f"people: {self.people} detections, {self.ranged} ranged, {self.tracks} tracks",
+            "ms per frame: " + ", ".join(f"{k} {v / n:.1f}" for k, v in self.stage_ms.items()),
+            f"wall time: {self.wall_s:.1f} s ({self.processed / max(self.wall_s, 1e-9):.2f} fps)",
+        ]
+        if self.interrupted:
+            out.insert(0, f"interrupted: outputs closed with the {self.processed} frames processed so far")
+        return out
+
+
+class _Counting:
+    """Counts the frames a stream yields (for the summary), passing them through."""
+
+    def __init__(self, frames: object) -> None:
+        self._frames, self.count = frames, 0
+
+    def __iter__(self) -> Iterator:
+        for f in self._frames:  # type: ignore[attr-defined]
+            self.count += 1
+            yield f
+
+
+def _open_sinks(spec: RunSpec, rig: object, stack: contextlib.ExitStack) -> dict[str, Sink]:
+    """Construct every requested sink (each fails here, before any frame, if it cannot write)."""
+    out = spec.config.output
+    for path in (spec.rrd, spec.mcap, spec.jsonl):
+        if path is not None and not Path(path).parent.is_dir():
+            raise OutputError(f"cannot write {path}: folder {Path(path).parent} does not exist")
+    sinks: dict[str, Sink] = {}
+    if spec.jsonl:
+        from pipeline.sinks.jsonl import JsonlSink
+
+        sinks["jsonl"] = stack.enter_context(JsonlSink(spec.jsonl))
+    if spec.mcap:
+        from pipeline.sinks.mcap import McapSink
+
+        sinks["mcap"] = stack.enter_context(
+            McapSink(spec.mcap, rig, image_every=out.image_every, jpeg_quality=out.jpeg_quality)
+        )
+    if spec.rrd or spec.spawn or spec.connect:
+        from pipeline.sinks.rerun import RerunSink
+
+        sinks["rerun"] = stack.enter_context(
+            RerunSink(
+                rig,
+                path=spec.rrd,
+                spawn=spec.spawn,
+                connect_url=spec.connect,
+                recording_name=Path(spec.left).stem,
+                image_every=out.image_every,
+                depth_every=out.depth_every,
+                jpeg_quality=out.jpeg_quality,
+            )
+        )
+    return sinks
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM unwinds like Ctrl-C, so the ExitStack finalises every output."""
+
+    def handler(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+class _Progress:
+    def __init__(self, total: int | None, enabled: bool) -> None:
+        self.total, self.enabled, self.t0 = total, enabled, time.monotonic()
+
+    def update(self, done: int) -> None:
+        if not self.enabled:
+            return
+        rate = done / max(1e-9, time.monotonic() - self.t0)
+        if self.total:
+            width = 30
+            filled = int(width * min(done, self.total) / self.total)
+            bar = "#" * filled + "-" * (width - filled)
+            text = f"\r[{bar}] {done}/{self.total} pairs, {rate:.1f} fps"
+        else:
+            text = f"\r{done} pairs, {rate:.1f} fps"
+        sys.stderr.write(text)
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def run(spec: RunSpec) -> Summary:
+    """Process one recording end to end; returns the summary (also when interrupted)."""
+    t_start = time.monotonic()
+    cfg = spec.config
+    calibration = load_calibration(spec.calib)
+    summary = Summary()
+    with contextlib.ExitStack() as stack, _sigterm_as_interrupt():
+        if spec.right is None:
+            sbs = stack.enter_context(SideBySideSource(spec.left, spec.fps))
+            size, fps_left, fps_right = sbs.size, sbs.fps, sbs.fps
+            sources = [sbs]
+        else:
+            left = stack.enter_context(open_source(spec.left, spec.fps))
+            right = stack.enter_context(open_source(spec.right, spec.fps))
+            if left.size != right.size:
+                raise SourceError(
+                    f"{spec.right}: frames are {right.size[0]}x{right.size[1]}, "
+                    f"but {spec.left} frames are {left.size[0]}x{left.size[1]}"
+                )
+            size, fps_left, fps_right = left.size, left.fps, right.fps
+            sources = [left, right]
+        check_size(calibration, size, spec.left)
+        rectifier = Rectifier(calibration, size)
+        rig = rectifier.rig
+        detector_options = dict(cfg.detector.options)
+        stages = Stages(
+            rectifier=rectifier,
+            matcher=DisparityMatcher(rig, cfg.disparity),
+            detector=detectors.create(cfg.detector.name, **detector_options),
+            ranging=cfg.ranging,
+            tracker=Tracker(rig, cfg.tracking),
+        )
+        sinks = _open_sinks(spec, rig, stack)
+        if spec.right is None:
+            summary.pairing = PairingStats()
+            counted = [_Counting(sbs)]
+            pairs = pair_hardware(counted[0], summary.pairing)  # type: ignore[arg-type]
+        else:
+            tolerance = int(cfg.pairing.tolerance_ms * 1e6) or default_tolerance_ns(fps_left, fps_right)
+            pairer = TimestampPairer(offset_ns=int(round(cfg.pairing.offset_ms * 1e6)), tolerance_ns=tolerance)
+            summary.pairing = pairer.stats
+            counted = [_Counting(left), _Counting(right)]
+            pairs = pairer(counted[0], counted[1])  # type: ignore[arg-type]
+        total = _expected_pairs(sources, spec.max_frames)
+        progress = _Progress(total, spec.progress)
+        track_ids: set[int] = set()
+        results = process(pairs, stages)
+        try:
+            for result in results:
+                sink_ms = {}
+                for name, sink in sinks.items():
+                    t0 = time.perf_counter()
+                    sink.write(result)
+                    sink_ms[f"sink.{name}"] = (time.perf_counter() - t0) * 1e3
+                summary.add(result, sink_ms)
+                track_ids.update(t.track_id for t in result.tracks)
+                progress.update(summary.processed)
+                if spec.max_frames is not None and summary.processed >= spec.max_frames:
+                    break
+        except KeyboardInterrupt:
+            summary.interrupted = True
+        finally:
+            results.close()
+            progress.close()
+            summary.tracks = len(track_ids)
+            summary.frames_left = counted[0].count
+            summary.frames_right = counted[-1].count
+            summary.skipped_left = sources[0].skipped
+            summary.skipped_right = sources[-1].skipped
+            summary.wall_s = time.monotonic() - t_start
+    return summary
+
+
+def _expected_pairs(sources: list, max_frames: int | None) -> int | None:
+    known = [s.frame_count for s in sources if s.frame_count]
+    total = min(known) if known else None
+    if max_frames is not None:
+        total = min(total, max_frames) if total else max_frames
+    return total
