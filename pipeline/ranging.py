@@ -23,7 +23,7 @@ from pipeline.config import RangingConfig
 from pipeline.types import Detection, Disparity, Observation, StereoRig
 
 _REFINE_STEPS = 6
-_REFINE_MAX_SHIFT_PX = 1.5  # a refinement that wanders further than this is not trusted
+_REFINE_MAX_SHIFT_PX = 0.5  # beyond SGBM's sub-pixel error: the alignment locked onto something else
 
 
 def _central(box: tuple[float, float, float, float], shrink: float, shape: tuple[int, int]) -> tuple[slice, slice]:
@@ -92,8 +92,9 @@ def refine_disparity(
         gg = float(np.dot(g, g))
         if gg < 1e-6 * g.size:
             return d0
+        # e(d + δ) ≈ e(d) + δ·R'(x − d), so the least-squares step is δ = −Σe·R' / ΣR'²
         step = -float(np.dot(e, g)) / gg
-        d -= step  # R(x − d − δ) ≈ R(x − d) − δ·R'(x − d); solve e ≈ −δ·R' for δ, then d ← d + δ
+        d += step
         if abs(d - d0) > _REFINE_MAX_SHIFT_PX:
             return d0
         if abs(step) < 1e-3:

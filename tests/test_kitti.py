@@ -1,0 +1,85 @@
+"""Ranging accuracy on real KITTI pairs against their labels (skipped when ../shared/data is absent)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.calibration import KITTI_DISPARITY_OFFSET_PX, load_calibration
+from pipeline.config import Config, DetectorConfig, DisparityConfig
+from pipeline.disparity import DisparityMatcher
+from pipeline.run import RunSpec, run
+from tests.conftest import SHARED_DATA
+
+KITTI = SHARED_DATA / "kitti_object_csc420_a4" / "a4" / "data"
+KITTI_2015 = SHARED_DATA / "kitti_stereo2015" / "KITTI_2015" / "training"
+pytestmark = pytest.mark.skipif(not KITTI.is_dir(), reason="../shared/data/kitti_object_csc420_a4 not present")
+
+
+def _p2(calib: Path) -> np.ndarray:
+    for line in calib.read_text().splitlines():
+        if line.startswith("P2:"):
+            return np.array(line.split()[1:], float).reshape(3, 4)
+    raise AssertionError(f"{calib}: no P2")
+
+
+def pedestrians() -> list[tuple[str, str, tuple[float, ...], int, np.ndarray]]:
+    """(split, id, box, occluded, body centre in camera-2 coordinates) for every labelled pedestrian."""
+    out = []
+    for label in sorted(KITTI.glob("*/gt_left/*.txt")):
+        split, frame = label.parent.parent.name, label.stem
+        p2 = _p2(KITTI / split / "calib" / f"{frame}.txt")
+        shift = p2[:, 3] / p2[0, 0]  # camera 2's offset from camera 0 (P2 = K·[I | t])
+        shift[2] = p2[2, 3]
+        for line in label.read_text().splitlines():
+            f = line.split()
+            if f[0] != "Pedestrian":
+                continue
+            h, _w, _l, x, y, z = map(float, f[8:14])
+            centre = np.array([x, y - h / 2, z]) + shift  # KITTI's location is the box's bottom centre
+            out.append((split, frame, tuple(map(float, f[4:8])), int(f[2]), centre))
+    return out
+
+
+def test_non_occluded_pedestrian_distances_within_1_5_percent(tmp_path: Path) -> None:
+    errors = []
+    for split, frame, box, occluded, centre in pedestrians():
+        if occluded:
+            continue
+        root = tmp_path / frame
+        for side in ("left", "right"):
+            (root / side).mkdir(parents=True)
+            (root / side / f"{frame}.jpg").symlink_to(KITTI / split / side / f"{frame}.jpg")
+        boxes = root / "boxes.jsonl"
+        boxes.write_text(json.dumps({"frame": 0, "boxes": [[*box, 1.0]]}) + "\n")
+        out = root / "out.jsonl"
+        config = dataclasses.replace(Config(), detector=DetectorConfig("boxes", {"path": str(boxes)}))
+        run(RunSpec(left=str(root / "left"), right=str(root / "right"),
+                    calib=str(KITTI / split / "calib" / f"{frame}.txt"), config=config, fps=10.0, jsonl=out))
+        (record,) = [json.loads(line) for line in out.read_text().splitlines()]
+        (person,) = record["people"]
+        truth = float(np.linalg.norm(centre))
+        errors.append(abs(person["distance_m"] - truth) / truth)
+    assert len(errors) == 7
+    print("KITTI relative errors %:", [round(100 * e, 2) for e in errors])
+    assert float(np.median(errors)) <= 0.015
+    assert max(errors) < 0.05
+
+
+@pytest.mark.skipif(not KITTI_2015.is_dir(), reason="../shared/data/kitti_stereo2015 not present")
+def test_kitti_disparity_offset_matches_dense_ground_truth() -> None:
+    """The KITTI reader's disparity offset, re-measured on KITTI 2015's LiDAR disparities."""
+    left = cv2.imread(str(next((KITTI_2015 / "image_2").glob("*.png"))), cv2.IMREAD_GRAYSCALE)
+    right = cv2.imread(str(next((KITTI_2015 / "image_3").glob("*.png"))), cv2.IMREAD_GRAYSCALE)
+    truth = cv2.imread(str(next((KITTI_2015 / "disp_occ_0").glob("*.png"))), cv2.IMREAD_UNCHANGED) / 256.0
+    rig = load_calibration(next(KITTI.glob("test/calib/[0-9]*[0-9].txt"))).rig((left.shape[1], left.shape[0]))
+    measured = DisparityMatcher(rig, DisparityConfig())(left, right).values_px
+    valid = (truth > 0) & ~np.isnan(measured)
+    assert valid.mean() > 0.08
+    offset = float(np.median(truth[valid] - measured[valid]))
+    assert abs(offset - KITTI_DISPARITY_OFFSET_PX) < 0.1

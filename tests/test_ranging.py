@@ -1,0 +1,122 @@
+"""Disparity and ranging on synthetic stereo with exact geometry."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.config import DisparityConfig, RangingConfig
+from pipeline.disparity import DisparityMatcher, disparity_range
+from pipeline.ranging import locate
+from pipeline.types import Detection, Disparity, StereoRig
+from tests.synthetic import render_scene
+
+RIG = StereoRig(focal_px=700.0, cx_px=320.0, cy_px=240.0, baseline_m=0.3, width_px=640, height_px=480)
+
+
+def grey(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+@pytest.mark.parametrize("method", ["sgbm", "bm"])
+def test_matcher_recovers_a_known_plane_disparity(method: str) -> None:
+    left, right = render_scene(RIG, background_m=12.0, cards=[])
+    disp = DisparityMatcher(RIG, DisparityConfig(method=method))(grey(left), grey(right))
+    assert disp.values_px.dtype == np.float32
+    truth = RIG.disparity_px(12.0)
+    inner = disp.values_px[20:-20, 160:-20]
+    valid = inner[~np.isnan(inner)]
+    assert valid.size > (0.9 if method == "sgbm" else 0.5) * inner.size  # BM is sparser by design
+    assert abs(float(np.median(valid)) - truth) < 0.1
+    assert np.mean(np.abs(valid - truth) < 0.5) > 0.9
+
+
+def test_invalid_pixels_are_nan_not_negative() -> None:
+    left, right = render_scene(RIG, background_m=12.0, cards=[])
+    disp = DisparityMatcher(RIG, DisparityConfig())(grey(left), grey(right))
+    assert np.isnan(disp.values_px[:, :10]).all()  # no match possible left of the search range
+    assert np.nanmin(disp.values_px) >= 0
+
+
+def test_disparity_range_follows_min_distance() -> None:
+    assert disparity_range(RIG, DisparityConfig(min_distance_m=2.0)) == 112  # f·B/2 = 105 → 112
+    assert disparity_range(RIG, DisparityConfig(min_distance_m=10.0)) == 32
+    assert disparity_range(RIG, DisparityConfig(num_disparities=64)) == 64
+
+
+@pytest.mark.parametrize("statistic", ["refined", "median", "mean"])
+@pytest.mark.parametrize("depth_m", [4.0, 9.5, 17.0])
+def test_person_card_is_ranged_to_its_body_centre(statistic: str, depth_m: float) -> None:
+    box = (250, 150, 310, 330)
+    left, right = render_scene(RIG, background_m=30.0, cards=[(box, depth_m)], seed=3)
+    g_left, g_right = grey(left), grey(right)
+    disp = DisparityMatcher(RIG, DisparityConfig())(g_left, g_right)
+    cfg = RangingConfig(statistic=statistic)
+    (obs,) = locate([Detection(tuple(map(float, box)), 1.0)], disp, RIG, cfg, g_left, g_right)
+    u, v = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+    surface = np.array(RIG.backproject(u, v, depth_m))
+    truth = float(np.linalg.norm(surface)) + cfg.body_offset_m
+    # plain statistics inherit SGBM's sub-pixel locking (up to ~0.25 px); refinement removes it
+    assert obs.distance_m == pytest.approx(truth, rel=0.004 if statistic == "refined" else 0.025)
+    assert obs.disparity_px == pytest.approx(RIG.disparity_px(depth_m), abs=0.05 if statistic == "refined" else 0.3)
+    z = RIG.depth_m(obs.disparity_px)  # σ follows the measured depth
+    assert obs.sigma_m == pytest.approx(z**2 * cfg.sigma_disparity_px / (RIG.focal_px * RIG.baseline_m), rel=1e-6)
+
+
+def test_refinement_removes_sub_pixel_bias() -> None:
+    box = (250, 150, 310, 330)
+    depth = RIG.focal_px * RIG.baseline_m / 21.3  # a disparity between SGBM's sub-pixel levels
+    left, right = render_scene(RIG, background_m=30.0, cards=[(box, depth)], seed=5)
+    g_left, g_right = grey(left), grey(right)
+    disp = DisparityMatcher(RIG, DisparityConfig())(g_left, g_right)
+    det = [Detection(tuple(map(float, box)), 1.0)]
+    refined = locate(det, disp, RIG, RangingConfig(statistic="refined"), g_left, g_right)[0].disparity_px
+    assert abs(refined - 21.3) < 0.05
+
+
+def test_too_few_valid_pixels_gives_no_position() -> None:
+    values = np.full((480, 640), np.nan, np.float32)
+    values[200:203, 300:303] = 20.0  # 9 valid pixels: below min_valid_pixels
+    (obs,) = locate([Detection((250.0, 150.0, 350.0, 330.0), 1.0)], Disparity(values), RIG, RangingConfig())
+    assert obs.position_m is None and obs.distance_m is None and obs.sigma_m is None
+
+
+def test_distance_gates_drop_out_of_range_people() -> None:
+    values = np.full((480, 640), RIG.disparity_px(100.0), np.float32)
+    (obs,) = locate([Detection((250.0, 150.0, 350.0, 330.0), 1.0)], Disparity(values), RIG, RangingConfig(max_distance_m=80))
+    assert obs.position_m is None and obs.disparity_px == pytest.approx(RIG.disparity_px(100.0))
+
+
+def test_statistics_choose_as_documented() -> None:
+    values = np.full((480, 640), np.nan, np.float32)
+    box = (200.0, 100.0, 300.0, 300.0)
+    rows, cols = slice(150, 251), slice(225, 276)  # the central half
+    patch = np.linspace(10, 30, (rows.stop - rows.start) * (cols.stop - cols.start)).reshape(rows.stop - rows.start, -1)
+    values[rows, cols] = patch
+    disp = Disparity(values)
+    det = [Detection(box, 1.0)]
+
+    def d(**kw: object) -> float:
+        return locate(det, disp, RIG, RangingConfig(**kw))[0].disparity_px  # type: ignore[arg-type]
+
+    assert d(statistic="median") == pytest.approx(20.0, abs=0.05)
+    assert d(statistic="min") == pytest.approx(10.0, abs=0.05)
+    assert d(statistic="max") == pytest.approx(30.0, abs=0.05)
+    assert d(statistic="percentile", percentile=90) == pytest.approx(28.0, abs=0.1)
+    assert d(statistic="mean") == pytest.approx(20.0, abs=0.05)
+
+
+def test_position_is_centre_pixel_ray_pushed_by_body_offset() -> None:
+    z = 8.0
+    values = np.full((480, 640), RIG.disparity_px(z), np.float32)
+    box = (400.0, 100.0, 460.0, 300.0)
+    for offset in (0.0, 0.3):
+        (obs,) = locate([Detection(box, 1.0)], Disparity(values), RIG, RangingConfig(body_offset_m=offset))
+        surface = np.array(RIG.backproject(430.0, 200.0, z))
+        assert obs.distance_m == pytest.approx(np.linalg.norm(surface) + offset, rel=1e-6)
+        direction = np.array(obs.position_m) / obs.distance_m
+        assert np.allclose(direction, surface / np.linalg.norm(surface))
+        assert math.isclose(RIG.project(obs.position_m)[0], 430.0, abs_tol=1e-6)
