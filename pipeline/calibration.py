@@ -74,14 +74,21 @@ def load_calibration(spec: str | Path) -> AnyCalibration:
         if not p.is_file():
             raise CalibrationError(f"{p}: no such calibration file")
     if len(parts) == 2:
-        return _read_opencv(parts[0], parts[1])
+        return _read_opencv_checked(parts[0], parts[1])
     path = parts[0]
     if path.suffix.lower() == ".txt":
         return _read_kitti(path)
     extrinsics = path.with_name("extrinsics" + path.suffix)
     if path.stem == "intrinsics" and extrinsics.is_file():
+        return _read_opencv_checked(path, extrinsics)
+    return _read_opencv_checked(path, None)
+
+
+def _read_opencv_checked(path: Path, extrinsics: Path | None) -> Calibration:
+    try:
         return _read_opencv(path, extrinsics)
-    return _read_opencv(path, None)
+    except (cv2.error, SystemError):  # parsed, but not a map of matrices
+        raise CalibrationError(f"{path}: not an OpenCV stereo calibration (expected K1 D1 K2 D2 R T)") from None
 
 
 def check_size(calibration: AnyCalibration, size: tuple[int, int], video: str) -> None:
@@ -96,7 +103,7 @@ def check_size(calibration: AnyCalibration, size: tuple[int, int], video: str) -
 def _open_storage(path: Path) -> cv2.FileStorage:
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error:
+    except (cv2.error, SystemError):  # the binding reports parse errors as either
         raise CalibrationError(f"{path}: not an OpenCV YAML/XML calibration file") from None
     if not fs.isOpened():
         raise CalibrationError(f"{path}: not an OpenCV YAML/XML calibration file")
