@@ -70,6 +70,8 @@ class RangingConfig:
     max_distance_m: float = 80.0
     sigma_disparity_px: float = 0.25
     body_offset_m: float = 0.15
+    min_height_m: float = 0.8
+    max_height_m: float = 2.5
 
     def __post_init__(self) -> None:
         _check(
@@ -88,6 +90,10 @@ class RangingConfig:
         )
         _check(self.sigma_disparity_px > 0, f"ranging.sigma_disparity_px: expected > 0, got {self.sigma_disparity_px}")
         _check(self.body_offset_m >= 0, f"ranging.body_offset_m: expected >= 0, got {self.body_offset_m}")
+        _check(
+            0 <= self.min_height_m < self.max_height_m,
+            f"ranging: expected 0 <= min_height_m < max_height_m, got {self.min_height_m}, {self.max_height_m}",
+        )
 
 
 @dataclass(frozen=True, slots=True)

@@ -10,6 +10,10 @@ of the width and height, which keeps out most of the background beside arms and 
 `refined` starts from that median and then aligns the person's own pixels (those whose disparity
 agrees with it) between left and right by a few Gauss–Newton steps of a 1-D shift, which removes
 most of SGBM's sub-pixel bias.
+
+A ranged box whose implied body height (box height × Z / f) is outside
+`min_height_m..max_height_m` is not a person — a pole or a sign far away that fooled the detector —
+and is dropped.
 """
 
 from __future__ import annotations
@@ -110,7 +114,8 @@ def locate(
     left_grey: np.ndarray | None = None,
     right_grey: np.ndarray | None = None,
 ) -> list[Observation]:
-    """One Observation per detection, in order; `position_m` None when the box cannot be ranged.
+    """An Observation per detection, in order; `position_m` None when the box cannot be ranged.
+    Ranged boxes of implausible metric height are left out.
 
     `left_grey`/`right_grey` (rectified uint8) are needed for the `refined` statistic only.
     """
@@ -122,6 +127,9 @@ def locate(
         z = rig.depth_m(d) if d is not None else math.inf
         if d is None or not (config.min_distance_m <= z <= config.max_distance_m):
             observations.append(Observation(det, disparity_px=d))
+            continue
+        height_m = det.height_px * z / rig.focal_px
+        if not (config.min_height_m <= height_m <= config.max_height_m):
             continue
         u, v = det.centre_px
         surface = np.array(rig.backproject(u, v, z))

@@ -50,7 +50,8 @@ def test_disparity_range_follows_min_distance() -> None:
 @pytest.mark.parametrize("statistic", ["refined", "median", "mean"])
 @pytest.mark.parametrize("depth_m", [4.0, 9.5, 17.0])
 def test_person_card_is_ranged_to_its_body_centre(statistic: str, depth_m: float) -> None:
-    box = (250, 150, 310, 330)
+    h = int(RIG.focal_px * 1.7 / depth_m)  # a 1.7 m tall person
+    box = (300 - h // 5, 240 - h // 2, 300 + h // 5, 240 + h // 2)
     left, right = render_scene(RIG, background_m=30.0, cards=[(box, depth_m)], seed=3)
     g_left, g_right = grey(left), grey(right)
     disp = DisparityMatcher(RIG, DisparityConfig())(g_left, g_right)
@@ -73,7 +74,8 @@ def test_refinement_removes_sub_pixel_bias() -> None:
     g_left, g_right = grey(left), grey(right)
     disp = DisparityMatcher(RIG, DisparityConfig())(g_left, g_right)
     det = [Detection(tuple(map(float, box)), 1.0)]
-    refined = locate(det, disp, RIG, RangingConfig(statistic="refined"), g_left, g_right)[0].disparity_px
+    cfg = RangingConfig(statistic="refined", max_height_m=100.0)  # geometry only: no person-height gate
+    refined = locate(det, disp, RIG, cfg, g_left, g_right)[0].disparity_px
     assert abs(refined - 21.3) < 0.05
 
 
@@ -100,7 +102,8 @@ def test_statistics_choose_as_documented() -> None:
     det = [Detection(box, 1.0)]
 
     def d(**kw: object) -> float:
-        return locate(det, disp, RIG, RangingConfig(**kw))[0].disparity_px  # type: ignore[arg-type]
+        cfg = RangingConfig(max_height_m=100.0, **kw)  # type: ignore[arg-type]
+        return locate(det, disp, RIG, cfg)[0].disparity_px
 
     assert d(statistic="median") == pytest.approx(20.0, abs=0.05)
     assert d(statistic="min") == pytest.approx(10.0, abs=0.05)
@@ -120,3 +123,13 @@ def test_position_is_centre_pixel_ray_pushed_by_body_offset() -> None:
         direction = np.array(obs.position_m) / obs.distance_m
         assert np.allclose(direction, surface / np.linalg.norm(surface))
         assert math.isclose(RIG.project(obs.position_m)[0], 430.0, abs_tol=1e-6)
+
+
+def test_boxes_of_implausible_body_height_are_dropped() -> None:
+    z = 40.0
+    values = np.full((480, 640), RIG.disparity_px(z), np.float32)
+    person = Detection((300.0, 200.0, 312.0, 231.0), 1.0)  # 31 px at 40 m: 1.77 m
+    pole = Detection((400.0, 100.0, 430.0, 190.0), 1.0)  # 90 px at 40 m: 5.1 m
+    child = Detection((100.0, 200.0, 110.0, 214.0), 1.0)  # 14 px at 40 m: 0.8 m
+    obs = locate([person, pole, child], Disparity(values), RIG, RangingConfig())
+    assert [o.detection for o in obs] == [person, child]
