@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -194,9 +195,17 @@ def _command_demo(args: argparse.Namespace) -> int:
 COMMANDS = {"run": _command_run, "demo": _command_demo}
 
 
+def _quiet_decoders(verbose: bool) -> None:
+    """FFmpeg's own log lines would break the one-line error promise; -v keeps them."""
+    if not verbose:
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET; read when FFmpeg loads
+        os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _quiet_decoders(args.verbose)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
         format="stereo-distance: %(levelname)s: %(message)s",

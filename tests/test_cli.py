@@ -1,0 +1,199 @@
+"""The command line as a user meets it: bad input gets one line and a non-zero exit, runs finish
+their files, an interrupted run keeps every frame it processed."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from pipeline.sinks.names import TOPIC_TRACKS
+from tests.conftest import REPO
+
+SAMPLE = REPO / "recordings" / "sample"
+
+
+def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "pipeline", *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=REPO
+    )
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess, *fragments: str) -> None:
+    assert proc.returncode == 2, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert lines[0].startswith("stereo-distance: error: ")
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
+def cut_video(src: Path, dst: Path, frames: int, size: tuple[int, int] | None = None) -> Path:
+    cap = cv2.VideoCapture(str(src))
+    fps = cap.get(cv2.CAP_PROP_FPS)
+    writer = None
+    for _ in range(frames):
+        ok, image = cap.read()
+        assert ok
+        if size is not None:
+            image = cv2.resize(image, size)
+        if writer is None:
+            writer = cv2.VideoWriter(str(dst), cv2.VideoWriter_fourcc(*"mp4v"), fps, (image.shape[1], image.shape[0]))
+        writer.write(image)
+    writer.release()
+    cap.release()
+    return dst
+
+
+@pytest.fixture(scope="module")
+def short_pair(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("short")
+    return cut_video(SAMPLE / "left.mp4", root / "left.mp4", 6), cut_video(SAMPLE / "right.mp4", root / "right.mp4", 6)
+
+
+def rrd_verify(path: Path) -> subprocess.CompletedProcess:
+    exe = shutil.which("rerun", path=str(Path(sys.executable).parent) + os.pathsep + os.environ.get("PATH", ""))
+    assert exe, "the rerun CLI comes with rerun-sdk"
+    return subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
+
+
+def mcap_tracks(path: Path) -> list[dict]:
+    with open(path, "rb") as f:
+        return [json.loads(m.data) for _s, c, m in make_reader(f).iter_messages() if c.topic == TOPIC_TRACKS]
+
+
+def test_missing_video(tmp_path: Path, short_pair: tuple[Path, Path]) -> None:
+    proc = cli("run", tmp_path / "nope.mp4", short_pair[1], "--calib", SAMPLE / "calib.yaml")
+    assert_one_line_error(proc, "nope.mp4", "no such video file")
+
+
+def test_unreadable_video(tmp_path: Path, short_pair: tuple[Path, Path]) -> None:
+    fake = tmp_path / "left.mp4"
+    fake.write_bytes(b"this is not a video" * 100)
+    proc = cli("run", fake, short_pair[1], "--calib", SAMPLE / "calib.yaml")
+    assert_one_line_error(proc, str(fake), "cannot open as a video")
+
+
+def test_missing_calibration(tmp_path: Path, short_pair: tuple[Path, Path]) -> None:
+    proc = cli("run", *short_pair, "--calib", tmp_path / "rig.yaml")
+    assert_one_line_error(proc, "rig.yaml", "no such calibration file")
+
+
+def test_mismatched_resolutions(tmp_path: Path, short_pair: tuple[Path, Path]) -> None:
+    small = cut_video(SAMPLE / "right.mp4", tmp_path / "right_small.mp4", 3, size=(640, 480))
+    proc = cli("run", short_pair[0], small, "--calib", SAMPLE / "calib.yaml")
+    assert_one_line_error(proc, "right_small.mp4", "640x480", "768x576")
+
+
+def test_calibration_that_does_not_fit_the_video(tmp_path: Path) -> None:
+    left = cut_video(SAMPLE / "left.mp4", tmp_path / "l.mp4", 3, size=(640, 480))
+    right = cut_video(SAMPLE / "right.mp4", tmp_path / "r.mp4", 3, size=(640, 480))
+    proc = cli("run", left, right, "--calib", SAMPLE / "calib.yaml")
+    assert_one_line_error(proc, "calib.yaml", "768x576", "l.mp4", "640x480")
+
+
+def test_unwritable_output_fails_before_processing(tmp_path: Path, short_pair: tuple[Path, Path]) -> None:
+    for flag in ("--jsonl", "--mcap", "--rrd"):
+        target = tmp_path / "no_such_dir" / f"out{flag.replace('--', '.')}"
+        start = time.monotonic()
+        proc = cli("run", *short_pair, "--calib", SAMPLE / "calib.yaml", flag, target)
+        assert_one_line_error(proc, str(target))
+        assert time.monotonic() - start < 30  # it did not process the video first
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    proc = cli("run", *short_pair, "--calib", SAMPLE / "calib.yaml", "--jsonl", blocker / "x.jsonl")
+    assert_one_line_error(proc, "x.jsonl")
+
+
+def test_unknown_detector_lists_the_available_ones(short_pair: tuple[Path, Path]) -> None:
+    proc = cli("run", *short_pair, "--calib", SAMPLE / "calib.yaml", "--detector", "yolo9000")
+    assert_one_line_error(proc, "yolo9000", "available:", "hog", "boxes")
+
+
+def test_bad_config_file(tmp_path: Path, short_pair: tuple[Path, Path]) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[ranging]\nshrinkk = 0.4\n")
+    proc = cli("run", *short_pair, "--calib", SAMPLE / "calib.yaml", "--config", cfg)
+    assert_one_line_error(proc, "c.toml", "shrinkk", "shrink")
+
+
+def test_corrupt_image_is_skipped_counted_and_the_run_goes_on(tmp_path: Path) -> None:
+    kitti = REPO.parent / "shared" / "data" / "kitti_object_csc420_a4" / "a4" / "data" / "test"
+    if not kitti.is_dir():
+        pytest.skip("../shared/data not present")
+    for side in ("left", "right"):
+        (tmp_path / side).mkdir()
+        for i, src in enumerate(sorted((kitti / side).glob("*.jpg"))[:3]):
+            shutil.copy(src, tmp_path / side / f"{i:03d}.jpg")
+    broken = tmp_path / "left" / "001.jpg"
+    broken.write_bytes(broken.read_bytes()[:200])  # truncated: cannot be decoded
+    out = tmp_path / "out.jsonl"
+    calib = kitti / "calib" / "004945.txt"
+    proc = cli("run", tmp_path / "left", tmp_path / "right", "--calib", calib, "--fps", "10", "--jsonl", out)
+    assert proc.returncode == 0, proc.stderr
+    assert "001.jpg" in proc.stderr and "skipped" in proc.stderr
+    assert "corrupt skipped: left 1, right 0" in proc.stdout
+    frames = [json.loads(line)["t_ns"] for line in out.read_text().splitlines()]
+    assert frames == [0, 200_000_000]  # the third pair still paired by time, not by position
+
+
+def test_run_writes_all_three_outputs_that_read_back(tmp_path: Path, short_pair: tuple[Path, Path]) -> None:
+    outs = {ext: tmp_path / f"out.{ext}" for ext in ("rrd", "mcap", "jsonl")}
+    proc = cli("run", *short_pair, "--calib", SAMPLE / "calib.yaml", "--rrd", outs["rrd"],
+               "--mcap", outs["mcap"], "--jsonl", outs["jsonl"])
+    assert proc.returncode == 0, proc.stderr
+    assert "pairs processed: 6" in proc.stdout and "ms per frame:" in proc.stdout
+    records = [json.loads(line) for line in outs["jsonl"].read_text().splitlines()]
+    assert [r["frame"] for r in records] == list(range(6))
+    assert sum(len(r["people"]) for r in records) >= 6
+    person = records[-1]["people"][0]
+    assert set(person) == {"track_id", "bbox_xyxy", "score", "disparity_px", "xyz_m", "distance_m",
+                           "distance_smoothed_m", "sigma_m", "velocity_mps"}
+    assert rrd_verify(outs["rrd"]).returncode == 0
+    assert [m["frame"] for m in mcap_tracks(outs["mcap"])] == list(range(6))
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_interrupted_run_closes_every_output_with_the_frames_so_far(tmp_path: Path, signum: int) -> None:
+    outs = {ext: tmp_path / f"out.{ext}" for ext in ("rrd", "mcap", "jsonl")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline", "run", SAMPLE / "left.mp4", SAMPLE / "right.mp4", "--calib",
+         SAMPLE / "calib.yaml", "--rrd", outs["rrd"], "--mcap", outs["mcap"], "--jsonl", outs["jsonl"]],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if outs["jsonl"].exists() and len(outs["jsonl"].read_text().splitlines()) >= 4:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signum)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    lines = outs["jsonl"].read_text().splitlines()
+    processed = len(lines)
+    assert 4 <= processed < 100
+    assert f"pairs processed: {processed}" in stdout and "interrupted" in stdout
+    assert all(json.loads(line)["frame"] == i for i, line in enumerate(lines))
+    assert len(mcap_tracks(outs["mcap"])) == processed
+    assert rrd_verify(outs["rrd"]).returncode == 0
+
+
+def test_demo_writes_outputs_and_says_how_to_open_them(tmp_path: Path) -> None:
+    proc = cli("demo", "--out", tmp_path / "demo", "--max-frames", "4")
+    assert proc.returncode == 0, proc.stderr
+    for name in ("demo.rrd", "demo.mcap", "demo.jsonl"):
+        assert (tmp_path / "demo" / name).stat().st_size > 0
+    assert "rerun " in proc.stdout
+    assert rrd_verify(tmp_path / "demo" / "demo.rrd").returncode == 0
