@@ -111,6 +111,7 @@ class TrackingConfig:
         _check(self.max_age_s > 0, f"tracking.max_age_s: expected > 0, got {self.max_age_s}")
         _check(self.gate > 0, f"tracking.gate: expected > 0, got {self.gate}")
         _check(self.accel_sigma_mps2 > 0, f"tracking.accel_sigma_mps2: expected > 0, got {self.accel_sigma_mps2}")
+        _check(self.lateral_sigma_px > 0, f"tracking.lateral_sigma_px: expected > 0, got {self.lateral_sigma_px}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -123,7 +124,7 @@ class DetectorConfig:
 
 @dataclass(frozen=True, slots=True)
 class PairingConfig:
-    """`tolerance_ms = 0` means half the left stream's frame period."""
+    """`tolerance_ms = 0` means half the shorter of the two streams' frame periods."""
 
     offset_ms: float = 0.0
     tolerance_ms: float = 0.0
@@ -202,6 +203,9 @@ def load_config(path: Path | None) -> Config:
         raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
     try:
         return from_dict(Config, data, where=str(path))
+    except ConfigError as e:  # a stage's own validator does not know the file: name it
+        message = str(e)
+        raise ConfigError(message if message.startswith(str(path)) else f"{path}: {message}") from None
     except TypeError as e:  # a wrong-typed nested value the dataclass itself rejected
         raise ConfigError(f"{path}: {e}") from None
 

@@ -94,6 +94,10 @@ class Tracker:
 
     def update(self, observations: list[Observation], t_ns: int) -> tuple[list[Person], list[Track]]:
         cfg = self.config
+        max_age_ns = int(cfg.max_age_s * 1e9)
+        # expire before associating: after a gap with no update calls (frames the pairer dropped),
+        # a track older than max_age_s must not be revived by the first observation after it
+        self._tracks = [tr for tr in self._tracks if t_ns - tr.last_hit_ns <= max_age_ns]
         for tr in self._tracks:
             tr.predict(t_ns, cfg.accel_sigma_mps2)
         ranged = [i for i, o in enumerate(observations) if o.position_m is not None]
@@ -137,7 +141,6 @@ class Tracker:
                 self._next_id += 1
                 self._tracks.append(tr)
                 assigned[i] = tr
-        max_age_ns = int(cfg.max_age_s * 1e9)
         self._tracks = [
             tr
             for tr in self._tracks

@@ -1,0 +1,272 @@
+"""Tracker on scripted observation sequences with explicit integer-nanosecond timestamps.
+
+Ground truth is the script itself: each walker's true position at each time is known, the
+measured depth is the truth plus Gaussian noise of the σ stereo ranging would report
+(σZ = Z²·σd/(f·B)), so id continuity, smoothing and velocity can be checked against it.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.config import RangingConfig, TrackingConfig
+from pipeline.tracking import Tracker
+from pipeline.types import Detection, Observation, StereoRig
+
+RIG = StereoRig(focal_px=700.0, cx_px=384.0, cy_px=288.0, baseline_m=0.3, width_px=768, height_px=576)
+SIGMA_D_PX = RangingConfig().sigma_disparity_px
+PERIOD_NS = 1_000_000_000 // 30  # 30 fps, integer ns
+HEIGHT_M, WIDTH_M = 1.7, 0.5
+
+
+def sigma_m(z: float) -> float:
+    """Depth σ that ranging reports at depth z: Z²·σd/(f·B)."""
+    return z * z * SIGMA_D_PX / (RIG.focal_px * RIG.baseline_m)
+
+
+def box_of(x: float, y: float, z: float) -> tuple[float, float, float, float]:
+    """The person box (rectified-left px) of a 1.7 m × 0.5 m person whose body centre is (x, y, z)."""
+    u, v = RIG.project((x, y, z))
+    half_w, half_h = WIDTH_M * RIG.focal_px / z / 2, HEIGHT_M * RIG.focal_px / z / 2
+    return (u - half_w, v - half_h, u + half_w, v + half_h)
+
+
+def observe(x: float, y: float, z: float, rng: np.random.Generator | None = None) -> Observation:
+    """A ranged observation of the true point (x, y, z): depth noise moves it along its viewing ray."""
+    s = sigma_m(z)
+    zn = z + (rng.normal(0.0, s) if rng is not None else 0.0)
+    scale = zn / z
+    return Observation(
+        detection=Detection(box_of(x, y, z), 0.9),
+        disparity_px=RIG.disparity_px(zn),
+        position_m=(x * scale, y * scale, zn),
+        sigma_m=s,
+    )
+
+
+def unranged(box: tuple[float, float, float, float]) -> Observation:
+    return Observation(detection=Detection(box, 0.8))
+
+
+def walker(t_s: float, start: tuple[float, float, float], velocity: tuple[float, float, float]):
+    return tuple(p + v * t_s for p, v in zip(start, velocity))
+
+
+def rms(values: list[float]) -> float:
+    return math.sqrt(sum(v * v for v in values) / len(values))
+
+
+def test_constant_velocity_walker_keeps_id_smooths_and_estimates_velocity() -> None:
+    rng = np.random.default_rng(1)
+    tracker = Tracker(RIG, TrackingConfig())
+    start, vel = (0.4, 0.3, 12.0), (0.0, 0.0, -1.2)  # towards the camera from 12 m
+    frames = 240  # 8 s at 30 fps: 12 m → 2.4 m
+    ids, raw_err, smooth_err, vel_err_late, vel_late = set(), [], [], [], []
+    for i in range(frames):
+        t_ns = i * PERIOD_NS
+        truth = walker(t_ns / 1e9, start, vel)
+        obs = observe(*truth, rng)
+        people, live = tracker.update([obs], t_ns)
+        assert len(people) == 1
+        track = people[0].track
+        if i < TrackingConfig().min_hits - 1:
+            assert track is None
+            continue
+        assert track is not None and [t.track_id for t in live] == [track.track_id]
+        ids.add(track.track_id)
+        true_distance = math.hypot(*truth)
+        if i >= 30:  # past the first second, when the velocity prior has been overcome
+            raw_err.append(obs.distance_m - true_distance)
+            smooth_err.append(track.distance_m - true_distance)
+        if i >= frames - 60:  # the last two seconds
+            vel_err_late.append(math.dist(track.velocity_mps, vel))
+            vel_late.append(track.velocity_mps)
+    assert ids == {1}
+    assert rms(smooth_err) < 0.6 * rms(raw_err)
+    # per-frame estimates still jitter with the measurement noise; their RMS and mean must be close
+    assert rms(vel_err_late) < 0.1
+    assert math.dist(np.mean(vel_late, axis=0), vel) < 0.05
+
+
+def test_birth_needs_min_hits() -> None:
+    cfg = TrackingConfig(min_hits=4)
+    tracker = Tracker(RIG, cfg)
+    for i in range(cfg.min_hits):
+        people, live = tracker.update([observe(0.0, 0.0, 6.0 - 0.04 * i)], i * PERIOD_NS)
+        if i < cfg.min_hits - 1:
+            assert people[0].track is None
+            assert live == []
+        else:
+            track = people[0].track
+            assert track is not None and track.confirmed and track.hits == cfg.min_hits
+            assert track.track_id == 1 and live == [track]
+            assert track.state == "tracked"
+
+
+def test_tentative_track_dies_on_first_miss() -> None:
+    tracker = Tracker(RIG, TrackingConfig(min_hits=3))
+    tracker.update([observe(0.0, 0.0, 6.0)], 0)
+    tracker.update([observe(0.0, 0.0, 6.0)], PERIOD_NS)
+    tracker.update([], 2 * PERIOD_NS)  # miss before confirmation
+    people, live = tracker.update([observe(0.0, 0.0, 6.0)], 3 * PERIOD_NS)
+    assert people[0].track is None and live == []
+    for i in (4, 5):
+        people, live = tracker.update([observe(0.0, 0.0, 6.0)], i * PERIOD_NS)
+    assert people[0].track is not None and people[0].track.track_id == 2  # a new track, not 1
+
+
+def _run_with_gap(gap_s: float, *, call_during_gap: bool) -> tuple[int, int, list[int]]:
+    """A walker seen for 1 s, unseen for `gap_s`, seen for 1 s: (id before, id after, live ids in the gap)."""
+    cfg = TrackingConfig()
+    tracker = Tracker(RIG, cfg)
+    start, vel = (0.0, 0.2, 8.0), (0.3, 0.0, -1.0)
+    gap_frames = round(gap_s * 30)
+    id_before = id_after = -1
+    live_in_gap: list[int] = []
+    for i in range(30 + gap_frames + 30):
+        t_ns = i * PERIOD_NS
+        in_gap = 30 <= i < 30 + gap_frames
+        if in_gap:
+            if call_during_gap:
+                _, live = tracker.update([], t_ns)
+                live_in_gap.extend(t.track_id for t in live)
+            continue
+        people, _ = tracker.update([observe(*walker(t_ns / 1e9, start, vel))], t_ns)
+        track = people[0].track
+        if i == 29:
+            id_before = track.track_id
+        if i == 30 + gap_frames + cfg.min_hits - 1:  # a new track would be confirmed by now
+            id_after = track.track_id
+    return id_before, id_after, live_in_gap
+
+
+@pytest.mark.parametrize("call_during_gap", [True, False], ids=["empty-updates", "no-updates"])
+def test_short_gap_keeps_id(call_during_gap: bool) -> None:
+    before, after, live_in_gap = _run_with_gap(0.6, call_during_gap=call_during_gap)
+    assert before == after == 1
+    if call_during_gap:
+        assert set(live_in_gap) == {1}  # coasting tracks stay in the live list
+
+
+@pytest.mark.parametrize("call_during_gap", [True, False], ids=["empty-updates", "no-updates"])
+def test_long_gap_gives_new_id(call_during_gap: bool) -> None:
+    # the walker reappears where the model predicts it, so only the age limit can separate the ids
+    before, after, _ = _run_with_gap(1.5, call_during_gap=call_during_gap)
+    assert before == 1
+    assert after == 2
+
+
+def test_coasting_track_state() -> None:
+    tracker = Tracker(RIG, TrackingConfig(min_hits=1))
+    tracker.update([observe(0.0, 0.0, 5.0)], 0)
+    _, live = tracker.update([], PERIOD_NS)
+    assert len(live) == 1 and live[0].misses == 1 and live[0].state == "coasting"
+
+
+def test_crossing_walkers_keep_ids() -> None:
+    rng = np.random.default_rng(2)
+    tracker = Tracker(RIG, TrackingConfig())
+    # A walks right at 5 m, B walks left at 6.5 m; their boxes overlap in the image mid-run
+    a_start, a_vel = (-2.0, 0.2, 5.0), (1.0, 0.0, 0.0)
+    b_start, b_vel = (2.5, 0.2, 6.5), (-1.2, 0.0, 0.0)
+    overlapped = False
+    id_of: dict[str, set[int]] = {"a": set(), "b": set()}
+    for i in range(120):  # 4 s
+        t_ns = i * PERIOD_NS
+        t_s = t_ns / 1e9
+        a = observe(*walker(t_s, a_start, a_vel), rng)
+        b = observe(*walker(t_s, b_start, b_vel), rng)
+        order = [("a", a), ("b", b)] if i % 2 else [("b", b), ("a", a)]  # order must not matter
+        people, live = tracker.update([o for _, o in order], t_ns)
+        ax1, _, ax2, _ = a.detection.xyxy_px
+        bx1, _, bx2, _ = b.detection.xyxy_px
+        overlapped |= min(ax2, bx2) > max(ax1, bx1)
+        if i >= TrackingConfig().min_hits - 1:
+            assert len(live) == 2
+            for (name, _), person in zip(order, people):
+                id_of[name].add(person.track.track_id)
+    assert overlapped  # the script really makes the boxes cross
+    assert len(id_of["a"]) == 1 and len(id_of["b"]) == 1
+    assert id_of["a"] != id_of["b"]
+
+
+@pytest.mark.parametrize("seed", [7, 11])
+def test_variable_dt_velocity(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    tracker = Tracker(RIG, TrackingConfig())
+    start, vel = (-1.0, 0.2, 7.0), (0.5, 0.0, -0.4)  # 7 m → 3 m over 10 s
+    t_ns, last = 0, None
+    late_errors, late_velocities = [], []
+    while t_ns < 10_000_000_000:
+        obs = observe(*walker(t_ns / 1e9, start, vel), rng)
+        people, _ = tracker.update([obs], t_ns)
+        last = people[0].track
+        if t_ns >= 5_000_000_000:
+            late_errors.append(math.dist(last.velocity_mps, vel))
+            late_velocities.append(last.velocity_mps)
+        t_ns += int(rng.integers(50_000_000, 200_000_001))  # 50–200 ms, irregular
+    assert last is not None and last.track_id == 1
+    assert len(late_errors) > 20
+    assert rms(late_errors) < 0.2
+    # a dt taken from frame counts instead of timestamps would bias the mean, not just add noise
+    assert math.dist(np.mean(late_velocities, axis=0), vel) < 0.05
+
+
+def test_variable_dt_matches_regular_dt_for_same_motion() -> None:
+    """With noise-free input, irregular spacing must not bias the velocity (dt comes from timestamps)."""
+    tracker = Tracker(RIG, TrackingConfig())
+    start, vel = (0.0, 0.0, 9.0), (0.0, 0.0, -1.5)
+    times = np.cumsum(np.tile([50_000_000, 200_000_000, 90_000_000, 130_000_000], 12))
+    for t_ns in [0, *times.tolist()]:
+        people, _ = tracker.update([observe(*walker(t_ns / 1e9, start, vel))], int(t_ns))
+    assert people[0].track.velocity_mps[2] == pytest.approx(-1.5, abs=0.02)
+    assert people[0].track.position_m[2] == pytest.approx(walker(int(times[-1]) / 1e9, start, vel)[2], abs=0.02)
+
+
+def test_unranged_observations_do_not_create_tracks() -> None:
+    tracker = Tracker(RIG, TrackingConfig(min_hits=1))
+    box = box_of(0.0, 0.0, 5.0)
+    for i in range(5):
+        people, live = tracker.update([unranged(box)], i * PERIOD_NS)
+        assert people[0].track is None and live == []
+    people, _ = tracker.update([observe(0.0, 0.0, 5.0)], 5 * PERIOD_NS)
+    assert people[0].track.track_id == 1  # no id was spent on the unranged ones
+
+
+def test_unranged_observation_borrows_overlapping_track_id() -> None:
+    tracker = Tracker(RIG, TrackingConfig())
+    for i in range(5):
+        tracker.update([observe(0.0, 0.0, 5.0), observe(2.0, 0.0, 5.0)], i * PERIOD_NS)
+    near = box_of(0.05, 0.0, 5.0)  # overlaps the first track's box, not the second's
+    far = box_of(-2.0, 0.0, 5.0)  # overlaps nothing
+    people, live = tracker.update([unranged(far), observe(2.0, 0.0, 5.0), unranged(near)], 5 * PERIOD_NS)
+    assert people[0].track is None
+    assert people[1].track.track_id == 2
+    assert people[2].track is not None and people[2].track.track_id == 1
+    assert people[2].track.misses == 1  # the id is borrowed; the filter was not updated
+    assert {t.track_id for t in live} == {1, 2}
+
+
+def test_ids_are_per_tracker_instance() -> None:
+    first, second = Tracker(RIG, TrackingConfig(min_hits=1)), Tracker(RIG, TrackingConfig(min_hits=1))
+    p1, _ = first.update([observe(0.0, 0.0, 5.0), observe(2.0, 0.0, 8.0)], 0)
+    p2, _ = second.update([observe(0.0, 0.0, 5.0)], 0)
+    assert [p.track.track_id for p in p1] == [1, 2]
+    assert p2[0].track.track_id == 1
+
+
+def test_tracker_does_not_mutate_input() -> None:
+    tracker = Tracker(RIG, TrackingConfig(min_hits=1))
+    rng = np.random.default_rng(5)
+    for i in range(10):
+        observations = [observe(0.1 * i, 0.0, 6.0, rng), unranged(box_of(-2.0, 0.0, 5.0)), observe(1.0, 0.0, 8.0, rng)]
+        snapshot = copy.deepcopy(observations)
+        ids = [id(o) for o in observations]
+        people, _ = tracker.update(observations, i * PERIOD_NS)
+        assert observations == snapshot
+        assert [id(o) for o in observations] == ids
+        assert [p.observation for p in people] == snapshot
