@@ -5,7 +5,12 @@ ENTITY_WORLD = "world"
 ENTITY_CAMERA = "world/camera"  # pinhole + rectified left image + person boxes
 ENTITY_IMAGE = "world/camera/image"
 ENTITY_BOXES = "world/camera/image/people"
+# the boxes' labels, shown from 2D points: box labels wrap to the box width, unreadable when narrow
+ENTITY_BOX_LABELS = "world/camera/image/labels"
 ENTITY_DEPTH = "world/camera/depth"
+# depth is logged at half resolution, under its own pinhole at the same pose as ENTITY_CAMERA
+ENTITY_DEPTH_CAMERA = "world/depth_camera"
+ENTITY_DEPTH_HALF = "world/depth_camera/depth"
 ENTITY_DISPARITY = "disparity"
 ENTITY_PEOPLE_3D = "world/people"
 ENTITY_DISTANCE = "distance"  # distance/track_<id>/{raw,smoothed}

@@ -1,0 +1,469 @@
+"""FrameResult → a rerun recording (.rrd file, spawned viewer and/or gRPC viewer) with its own layout.
+
+The sink owns one explicit `rr.RecordingStream` (never rerun's global stream), so nothing else in
+the process is affected and several sinks can coexist. Every output is attached to that stream
+with a single `set_sinks` call, so a file, a spawned viewer and a remote viewer all receive the
+same data at once.
+
+What is logged (entity paths in `pipeline.sinks.names`):
+
+* static, once in `__enter__`: `world` view coordinates RDF (it *is* the rectified left camera
+  frame: x right, y down, z forward), the rectified left pinhole at `world/camera`, the
+  half-resolution pinhole the depth image is back-projected through, series styling for the sync
+  plot, and a blueprint (layout) that opens ready to read;
+* per frame on timelines `frame` (sequence = index) and `video_time` (integer nanoseconds): the
+  rectified left image as JPEG, person boxes with `id 3 · 7.4 m` labels, 3D points of the
+  confirmed tracks, per-track distance series (raw observation and smoothed track), the sync
+  residual and per-stage timings;
+* every `depth_every` frames: metric depth from the disparity (uint16 millimetres, lossless, at
+  half resolution) under its own pinhole, and a colour-mapped JPEG of the disparity for 2D viewing.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from pipeline.errors import ConfigError, OutputError
+from pipeline.sinks.colors import track_color
+from pipeline.sinks.names import (
+    ENTITY_BOX_LABELS,
+    ENTITY_BOXES,
+    ENTITY_CAMERA,
+    ENTITY_DEPTH_CAMERA,
+    ENTITY_DEPTH_HALF,
+    ENTITY_DISPARITY,
+    ENTITY_DISTANCE,
+    ENTITY_IMAGE,
+    ENTITY_PEOPLE_3D,
+    ENTITY_SYNC,
+    ENTITY_TIMING,
+    ENTITY_WORLD,
+)
+from pipeline.types import FrameResult, Person, StereoRig, Track
+
+log = logging.getLogger(__name__)
+
+TIMELINE_FRAME = "frame"
+TIMELINE_VIDEO = "video_time"
+SPAWN_PORT = 9876
+DEPTH_MM_PER_M = 1000.0
+DEPTH_MAX_MM = 65535  # uint16; farther depths are logged as 0 (no data), like invalid disparity
+PERSON_RADIUS_M = 0.2
+COASTING_ALPHA = 110  # boxes/points of tracks coasting through a miss are drawn translucent
+BOX_RADIUS_PX = 1.5
+# timestamps at or after this are wall-clock (Unix epoch, after 2001-09-09); earlier ones are
+# durations since the start of the video
+_EPOCH_THRESHOLD_NS = 1_000_000_000_000_000_000
+
+
+def track_entity(track_id: int, kind: str) -> str:
+    """`distance/track_<id>/<kind>` where kind is "raw" or "smoothed"."""
+    return f"{ENTITY_DISTANCE}/track_{track_id}/{kind}"
+
+
+def person_label(person: Person) -> str:
+    """`id 3 · 7.4 m`: smoothed distance when tracked, raw when not; "person" / "?" when unknown."""
+    track = person.track
+    who = "person" if track is None else f"id {track.track_id}"
+    distance = person.observation.distance_m if track is None else track.distance_m
+    return f"{who} · {_metres(distance)}"
+
+
+def depth_mm(disparity_px: np.ndarray, rig: StereoRig) -> np.ndarray:
+    """HxW float32 disparity (NaN invalid) → HxW uint16 depth in millimetres, 0 where unknown.
+
+    Z = f·B / (d + offset); non-positive effective disparity, NaN, and depths beyond 65.535 m are 0.
+    """
+    d = disparity_px.astype(np.float32, copy=False) + np.float32(rig.disparity_offset_px)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_mm = np.float32(rig.focal_px * rig.baseline_m * DEPTH_MM_PER_M) / d
+    good = (d > 0) & np.isfinite(z_mm) & (z_mm <= DEPTH_MAX_MM)
+    return np.where(good, np.rint(z_mm), 0).astype(np.uint16)
+
+
+def disparity_colormap(disparity_px: np.ndarray, max_px: float) -> np.ndarray:
+    """HxW float32 disparity → HxWx3 BGR uint8, turbo over [0, max_px], black where invalid."""
+    valid = np.isfinite(disparity_px)
+    scaled = np.nan_to_num(disparity_px, nan=0.0) * np.float32(255.0 / max_px)
+    u8 = np.clip(scaled, 0, 255).astype(np.uint8)
+    bgr = cv2.applyColorMap(u8, cv2.COLORMAP_TURBO)
+    bgr[~valid] = 0
+    return bgr
+
+
+def _metres(distance_m: float | None) -> str:
+    return "?" if distance_m is None or not math.isfinite(distance_m) else f"{distance_m:.1f} m"
+
+
+def _rgba(track_id: int | None, alpha: int = 255) -> tuple[int, int, int, int]:
+    return (*track_color(track_id), alpha)
+
+
+class RerunSink:
+    """Writes FrameResults to a rerun recording; a context manager (see `pipeline.sinks.base.Sink`).
+
+    Outputs (any combination, at least one): `path` saves an .rrd file, `spawn` starts a local
+    viewer on port 9876, `connect_url` streams to a running viewer over gRPC
+    (`rerun+http://HOST:9876/proxy`). The file and the viewer connections are opened on
+    construction, so an unwritable `path` raises `OutputError` at once.
+
+    `image_every` / `depth_every`: log the JPEG image / the depth + disparity every N frames
+    (boxes, points and scalars are logged every frame). `disparity_max_px` fixes the colour scale
+    of the disparity view; None takes it from the first disparity logged (its maximum rounded up
+    to a multiple of 16) so colours stay stable over the recording.
+
+    Size with the defaults, 768x576: about 0.12 MB a frame (a textured scene: JPEG image ~85 kB
+    every frame; half-size 16-bit depth ~115 kB and disparity JPEG ~45 kB every 5th frame), i.e.
+    ~12 MB per 100 frames. Full-size depth would be ~19 MB, too close to a 25 MB budget.
+    """
+
+    def __init__(
+        self,
+        rig: StereoRig,
+        *,
+        path: str | Path | None = None,
+        spawn: bool = False,
+        connect_url: str | None = None,
+        application_id: str = "stereo-distance",
+        recording_name: str | None = None,
+        image_every: int = 1,
+        depth_every: int = 5,
+        jpeg_quality: int = 80,
+        disparity_max_px: float | None = None,
+    ) -> None:
+        if path is None and not spawn and connect_url is None:
+            raise ConfigError("rerun sink has nowhere to write: expected a path, spawn=True or a connect_url")
+        for name, value in (("image_every", image_every), ("depth_every", depth_every)):
+            if not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"rerun {name} must be a positive integer, got {value!r}")
+        if not (isinstance(jpeg_quality, int) and 1 <= jpeg_quality <= 100):
+            raise ConfigError(f"rerun jpeg_quality must be an integer in 1..100, got {jpeg_quality!r}")
+        if disparity_max_px is not None and not (math.isfinite(disparity_max_px) and disparity_max_px > 0):
+            raise ConfigError(f"rerun disparity_max_px must be positive, got {disparity_max_px}")
+
+        self.rig = rig
+        self.path = None if path is None else Path(path)
+        self.image_every = image_every
+        self.depth_every = depth_every
+        self.jpeg_quality = jpeg_quality
+        self.disparity_max_px = disparity_max_px
+        self.recording_name = recording_name
+        self._tracks_styled: set[int] = set()
+        self._stages_styled: set[str] = set()
+        self._video_is_timestamp: bool | None = None
+        self._entered = False
+
+        self._stream: rr.RecordingStream | None = None
+        if self.path is not None:
+            _check_writable(self.path)
+        stream = rr.RecordingStream(application_id)
+        sinks = _open_sinks(stream, self.path, spawn, connect_url)
+        try:
+            stream.set_sinks(*sinks)
+        except RuntimeError as e:
+            raise OutputError(
+                f"cannot open the rerun outputs (file {self.path}, spawn={spawn}, connect_url={connect_url}): {e}"
+            ) from e
+        self._stream = stream
+
+    # --- context manager ---------------------------------------------------------------------
+
+    def __enter__(self) -> "RerunSink":
+        stream = self._require_open()
+        if self._entered:
+            return self
+        self._entered = True
+        if self.recording_name is not None:
+            stream.send_recording_name(self.recording_name)
+        stream.send_blueprint(blueprint(self.rig), make_active=True, make_default=True)
+        self._log_static(stream)
+        return self
+
+    def __exit__(self, exc_type: object = None, *exc: object) -> None:
+        try:
+            self.close()
+        except OutputError:
+            if exc_type is None:
+                raise
+            log.exception("rerun sink: closing after an error failed too")  # keep the first error
+
+    def close(self) -> None:
+        """Flush and close every output (the .rrd gets its footer); safe to call twice.
+
+        Raises OutputError when the flush failed (e.g. a viewer that never answered); the file
+        and connections are closed all the same.
+        """
+        stream, self._stream = self._stream, None
+        if stream is None:
+            return
+        try:
+            stream.flush()
+        except RuntimeError as e:
+            raise OutputError(f"rerun sink could not flush its outputs (file {self.path}): {e}") from e
+        finally:
+            stream.disconnect()
+
+    # --- data ----------------------------------------------------------------------------------
+
+    def _log_static(self, stream: rr.RecordingStream) -> None:
+        rig = self.rig
+        stream.log(ENTITY_WORLD, rr.ViewCoordinates.RDF, static=True)
+        stream.log(
+            ENTITY_CAMERA,
+            rr.Pinhole(
+                image_from_camera=rig.intrinsics,
+                resolution=[rig.width_px, rig.height_px],
+                camera_xyz=rr.ViewCoordinates.RDF,
+                image_plane_distance=1.0,
+            ),
+            static=True,
+        )
+        # The depth is logged at half resolution (a quarter of the bytes); it needs a pinhole of
+        # its own resolution to be back-projected right, at the same pose as the full-size one.
+        w, h = _half_size(rig)
+        stream.log(
+            ENTITY_DEPTH_CAMERA,
+            rr.Pinhole(
+                image_from_camera=_half_intrinsics(rig),
+                resolution=[w, h],
+                camera_xyz=rr.ViewCoordinates.RDF,
+                image_plane_distance=0.0,  # no second frustum in the 3D view
+            ),
+            static=True,
+        )
+        stream.log(ENTITY_SYNC, rr.SeriesLines(names=["sync residual (ms)"], colors=[(120, 120, 120)]), static=True)
+
+    def write(self, result: FrameResult) -> None:
+        """Log one frame; see the module docstring for what goes where."""
+        stream = self._require_open()
+        if not self._entered:
+            raise RuntimeError("RerunSink.write called outside its `with` block")
+        self._set_time(stream, result)
+        if result.index % self.image_every == 0:
+            self._log_image(stream, result.image)
+        self._log_boxes(stream, result)
+        self._log_people_3d(stream, result.tracks)
+        self._log_distances(stream, result)
+        if result.index % self.depth_every == 0:
+            self._log_depth(stream, result.disparity.values_px)
+        stream.log(ENTITY_SYNC, rr.Scalars([result.sync_ms]))
+        for stage, ms in result.timings_ms.items():
+            entity = f"{ENTITY_TIMING}/{rr.escape_entity_path_part(stage)}"
+            if stage not in self._stages_styled:
+                self._stages_styled.add(stage)
+                # rerun's automatic colours are often alike; borrow the palette, by first appearance
+                color = track_color(len(self._stages_styled))
+                stream.log(entity, rr.SeriesLines(names=[f"{stage} (ms)"], colors=[color]), static=True)
+            stream.log(entity, rr.Scalars([float(ms)]))
+
+    def _set_time(self, stream: rr.RecordingStream, result: FrameResult) -> None:
+        stream.set_time(TIMELINE_FRAME, sequence=result.index)
+        t_ns = int(result.timestamp_ns)
+        if self._video_is_timestamp is None:  # a timeline cannot change type: decide once
+            self._video_is_timestamp = t_ns >= _EPOCH_THRESHOLD_NS
+        if self._video_is_timestamp:
+            stream.set_time(TIMELINE_VIDEO, timestamp=np.datetime64(t_ns, "ns"))
+        else:
+            stream.set_time(TIMELINE_VIDEO, duration=np.timedelta64(t_ns, "ns"))
+
+    def _log_image(self, stream: rr.RecordingStream, image_bgr: np.ndarray) -> None:
+        # cv2 encodes from BGR, so the JPEG's colours are right without a conversion
+        stream.log(ENTITY_IMAGE, rr.EncodedImage(contents=self._jpeg(image_bgr), media_type="image/jpeg"))
+
+    def _jpeg(self, image_bgr: np.ndarray) -> bytes:
+        ok, buf = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        if not ok:
+            raise OutputError(f"JPEG encoding failed for an image of shape {image_bgr.shape}")
+        return buf.tobytes()
+
+    def _log_boxes(self, stream: rr.RecordingStream, result: FrameResult) -> None:
+        boxes, labels, colors = [], [], []
+        seen: set[int] = set()
+        for person in result.people:
+            track_id = None if person.track is None else person.track.track_id
+            if track_id is not None:
+                seen.add(track_id)
+            boxes.append(person.observation.detection.xyxy_px)
+            labels.append(person_label(person))
+            colors.append(_rgba(track_id))
+        for track in result.tracks:  # coasting through a miss: its predicted box, translucent
+            if track.track_id not in seen:
+                boxes.append(track.xyxy_px)
+                labels.append(f"id {track.track_id} · {_metres(track.distance_m)}")
+                colors.append(_rgba(track.track_id, COASTING_ALPHA))
+        xyxy = np.asarray(boxes, np.float32).reshape(-1, 4)
+        # an empty batch clears last frame's boxes (rerun shows the latest value otherwise)
+        stream.log(
+            ENTITY_BOXES,
+            rr.Boxes2D(
+                array=xyxy,
+                array_format=rr.Box2DFormat.XYXY,
+                labels=labels,
+                colors=colors,
+                radii=BOX_RADIUS_PX,
+                show_labels=False,  # shown by the points below; kept here for hover and selection
+            ),
+        )
+        # rerun wraps a box's label to the box width (so "id 3 · 7.4 m" breaks on a distant person);
+        # a point's label does not wrap, and one at the bottom centre lands where the box's would.
+        stream.log(
+            ENTITY_BOX_LABELS,
+            rr.Points2D(
+                np.stack([(xyxy[:, 0] + xyxy[:, 2]) / 2, xyxy[:, 3]], axis=1),
+                labels=labels,
+                colors=colors,
+                radii=0.0,
+                show_labels=True,
+            ),
+        )
+
+    def _log_people_3d(self, stream: rr.RecordingStream, tracks: tuple[Track, ...]) -> None:
+        confirmed = [t for t in tracks if t.confirmed]
+        stream.log(
+            ENTITY_PEOPLE_3D,
+            rr.Points3D(
+                np.asarray([t.position_m for t in confirmed], np.float32).reshape(-1, 3),
+                labels=[f"id {t.track_id} · {_metres(t.distance_m)}" for t in confirmed],
+                colors=[_rgba(t.track_id, 255 if t.misses == 0 else COASTING_ALPHA) for t in confirmed],
+                radii=PERSON_RADIUS_M,
+                show_labels=True,
+            ),
+        )
+
+    def _log_distances(self, stream: rr.RecordingStream, result: FrameResult) -> None:
+        for track in result.tracks:
+            self._style_track(stream, track.track_id)
+            stream.log(track_entity(track.track_id, "smoothed"), rr.Scalars([track.distance_m]))
+        for person in result.people:
+            track, raw = person.track, person.observation.distance_m
+            if track is None or raw is None:
+                continue
+            self._style_track(stream, track.track_id)
+            stream.log(track_entity(track.track_id, "raw"), rr.Scalars([raw]))
+
+    def _style_track(self, stream: rr.RecordingStream, track_id: int) -> None:
+        if track_id in self._tracks_styled:
+            return
+        self._tracks_styled.add(track_id)
+        color = [_rgba(track_id)]
+        stream.log(
+            track_entity(track_id, "smoothed"),
+            rr.SeriesLines(names=[f"id {track_id}"], colors=color, widths=[2.0]),
+            static=True,
+        )
+        stream.log(
+            track_entity(track_id, "raw"),
+            rr.SeriesPoints(names=[f"id {track_id} raw"], colors=color, markers=["circle"], marker_sizes=[2.0]),
+            static=True,
+        )
+
+    def _log_depth(self, stream: rr.RecordingStream, disparity_px: np.ndarray) -> None:
+        rig = self.rig
+        if disparity_px.shape != (rig.height_px, rig.width_px):
+            raise ValueError(
+                f"disparity must match the rig: expected shape {(rig.height_px, rig.width_px)}, "
+                f"got {disparity_px.shape}"
+            )
+        # nearest-neighbour halving: averaging would blend foreground and background depths
+        half = disparity_px[::2, ::2]
+        stream.log(ENTITY_DEPTH_HALF, rr.DepthImage(depth_mm(half, rig), meter=DEPTH_MM_PER_M, colormap="turbo"))
+        if self.disparity_max_px is None:
+            finite = half[np.isfinite(half)]
+            top = float(finite.max()) if finite.size else 64.0
+            self.disparity_max_px = 16.0 * max(1, math.ceil(top / 16.0))
+        # Lossy is fine here: this view is for the eye (values are in the depth image), and a
+        # colour-mapped JPEG is ~10x smaller than the float32 image.
+        stream.log(
+            ENTITY_DISPARITY,
+            rr.EncodedImage(
+                contents=self._jpeg(disparity_colormap(disparity_px, self.disparity_max_px)),
+                media_type="image/jpeg",
+            ),
+        )
+
+    def _require_open(self) -> rr.RecordingStream:
+        if self._stream is None:
+            raise RuntimeError("RerunSink is closed")
+        return self._stream
+
+
+def _check_writable(path: Path) -> None:
+    try:
+        with open(path, "wb"):
+            pass
+    except OSError as e:
+        raise OutputError(f"cannot write rerun recording {path}: {e.strerror or e}") from e
+
+
+def _open_sinks(
+    stream: rr.RecordingStream, path: Path | None, spawn: bool, connect_url: str | None
+) -> list[rr.FileSink | rr.GrpcSink]:
+    """The rerun sinks for the outputs asked for; `spawn` starts the viewer process here."""
+    sinks: list[rr.FileSink | rr.GrpcSink] = []
+    if path is not None:
+        sinks.append(rr.FileSink(str(path)))
+    if connect_url is not None:
+        try:
+            sinks.append(rr.GrpcSink(connect_url))
+        except RuntimeError as e:  # rerun checks the scheme and the /proxy path
+            raise ConfigError(f"bad rerun connect_url {connect_url!r}: {e}") from e
+    if spawn:
+        # only the viewer process: its connection is one more sink, so it can sit beside a file
+        rr.spawn(port=SPAWN_PORT, connect=False, recording=stream)
+        spawned = rr.GrpcSink(f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy")
+        if spawned not in sinks:  # set_sinks refuses duplicates (connect_url may name the same one)
+            sinks.append(spawned)
+    return sinks
+
+
+def _half_size(rig: StereoRig) -> tuple[int, int]:
+    """(width, height) of `array[::2, ::2]` of a rig-sized image."""
+    return ((rig.width_px + 1) // 2, (rig.height_px + 1) // 2)
+
+
+def _half_intrinsics(rig: StereoRig) -> np.ndarray:
+    """K of the [::2, ::2] image: pixel (u, v) there is pixel (2u, 2v) of the full image."""
+    k = rig.intrinsics.copy()
+    k[:2] /= 2.0
+    return k
+
+
+def blueprint(rig: StereoRig) -> rrb.Blueprint:
+    """The layout: image + boxes and disparity on top (large), 3D scene and plots below.
+
+    The side panels start collapsed (one click opens them) so the views get the window.
+    """
+    # fixed to the image, so boxes reaching past its border do not zoom the view out
+    bounds = rrb.VisualBounds2D(x_range=[0, rig.width_px], y_range=[0, rig.height_px])
+    image = rrb.Spatial2DView(name="left (rectified) + people", origin=ENTITY_CAMERA, visual_bounds=bounds)
+    disparity = rrb.Spatial2DView(name="disparity", origin=ENTITY_DISPARITY, visual_bounds=bounds)
+    scene = rrb.Spatial3DView(
+        name="3D (left camera frame, metres)",
+        origin=ENTITY_WORLD,
+        # above, behind and left of the camera (y is down), so the spread in depth is visible
+        eye_controls=rrb.EyeControls3D(
+            position=(-2.5, -3.0, -2.5), look_target=(0.0, 0.5, 4.5), eye_up=(0.0, -1.0, 0.0)
+        ),
+    )
+    distance = rrb.TimeSeriesView(
+        name="distance (m)", origin=ENTITY_DISTANCE, plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftTop)
+    )
+    sync = rrb.TimeSeriesView(name="sync residual (ms)", origin=ENTITY_SYNC, plot_legend=rrb.PlotLegend(visible=False))
+    timing = rrb.TimeSeriesView(name="stage time (ms)", origin=ENTITY_TIMING)
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(image, disparity, column_shares=[1, 1]),
+            rrb.Horizontal(scene, distance, rrb.Vertical(sync, timing), column_shares=[2, 2, 1]),
+            row_shares=[3, 2],
+        ),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline=TIMELINE_VIDEO),
+    )

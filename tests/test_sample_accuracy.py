@@ -1,0 +1,53 @@
+"""The product's promise on the bundled sample, default settings: distance, recall, false people."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from pipeline.run import RunSpec, run
+from tests.sample_eval import SAMPLE, Score, score, truth_in_rectified_frame
+
+
+@pytest.fixture(scope="module")
+def default_run(tmp_path_factory: pytest.TempPathFactory) -> Score:
+    out = tmp_path_factory.mktemp("sample") / "out.jsonl"
+    summary = run(RunSpec(left=str(SAMPLE / "left.mp4"), right=str(SAMPLE / "right.mp4"),
+                          calib=str(SAMPLE / "calib.yaml"), jsonl=out))
+    assert summary.processed == 100 and summary.pairing.dropped_left == 0
+    result = score(out)
+    print(f"sample: median error {100 * result.median_error:.2f} %, recall {100 * result.recall:.1f} %, "
+          f"{result.false_per_frame:.2f} false people per frame over {result.frames} frames")
+    return result
+
+
+def test_median_relative_distance_error_within_2_percent(default_run: Score) -> None:
+    assert len(default_run.distance_errors) > 300
+    assert default_run.median_error <= 0.02
+
+
+def test_at_least_80_percent_of_people_50_px_or_taller_found(default_run: Score) -> None:
+    assert default_run.truth_people > 400
+    assert default_run.recall >= 0.80
+
+
+def test_at_most_half_a_false_person_per_frame(default_run: Score) -> None:
+    assert default_run.frames == 100
+    assert default_run.false_per_frame <= 0.5
+
+
+def test_scoring_catches_a_wrong_run(tmp_path: Path) -> None:
+    """The scorer itself: boxes moved off the people are false, distances 10 % long are 10 % errors."""
+    truth = truth_in_rectified_frame()
+    path = tmp_path / "run.jsonl"
+    with open(path, "w") as f:
+        for frame in (0, 1):
+            moved = [{"bbox_xyxy": [p["bbox_xyxy"][0] + 200, p["bbox_xyxy"][1], p["bbox_xyxy"][2] + 200, p["bbox_xyxy"][3]],
+                      "score": 1.0, "distance_m": p["distance_m"]} for p in truth[frame]]
+            long = [{"bbox_xyxy": p["bbox_xyxy"], "score": 1.0, "distance_m": 1.1 * p["distance_m"]} for p in truth[frame]]
+            f.write(json.dumps({"frame": frame, "people": moved + long}) + "\n")
+    wrong = score(path)
+    assert wrong.false_people > 0 and wrong.recall == 1.0
+    assert wrong.median_error == pytest.approx(0.1, abs=1e-6)
