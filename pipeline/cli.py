@@ -13,7 +13,7 @@ import os
 import sys
 from pathlib import Path
 
-from pipeline.config import Config, load_config, override
+from pipeline.config import Config, PairingConfig, load_config, override
 from pipeline.errors import ConfigError, StereoDistanceError
 
 EXIT_ERROR = 2
@@ -36,7 +36,9 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--percentile", type=float, help="percentile for --statistic percentile")
     g.add_argument("--shrink", type=float, help="central fraction of the box used for ranging (default 0.5)")
     g.add_argument("--max-distance", type=float, help="drop people farther than this (m, default 80)")
-    g.add_argument("--offset-ms", type=float, help="add this to the right stream's timestamps before pairing")
+    g.add_argument("--sync", choices=("auto", "none"),
+                   help="auto (default): estimate the right stream's time offset from the content; none: pair by index")
+    g.add_argument("--offset-ms", type=float, help="add this to the right stream's timestamps instead of estimating it")
     g.add_argument("--tolerance-ms", type=float, help="max pairing residual (default half a frame period)")
 
 
@@ -68,6 +70,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--fps", type=float, help="frame rate of image folders without timestamps.txt (or to override a video's)")
     _add_pipeline_options(run)
     _add_output_options(run)
+
+    sync = sub.add_parser("sync", help="estimate the time offset between two recordings and print the pairing")
+    sync.add_argument("left", help="left video, image folder or quoted glob")
+    sync.add_argument("right", help="right video, image folder or quoted glob")
+    sync.add_argument("--fps", type=float, help="frame rate of image folders without timestamps.txt")
+    sync.add_argument("--config", type=Path, help="TOML file; its [pairing] table applies")
+    sync.add_argument("--max-offset-s", type=float, help="search offsets up to ± this many seconds (default 10)")
+    sync.add_argument("--window-s", type=float, help="read at most this many seconds of each recording (default 60)")
+    sync.add_argument("--min-confidence", type=float, help="refuse below this confidence (default 0.2)")
+    sync.add_argument("--json", type=Path, help="also write the figures as JSON")
 
     demo = sub.add_parser("demo", help="run everything on the bundled sample recording")
     demo.add_argument("--out", type=Path, default=Path("stereo-distance-out") / "demo",
@@ -112,9 +124,16 @@ def config_from_args(args: argparse.Namespace) -> Config:
             shrink=args.shrink,
             max_distance_m=args.max_distance,
         ),
-        pairing=override(cfg.pairing, offset_ms=args.offset_ms, tolerance_ms=args.tolerance_ms),
+        pairing=_pairing(cfg.pairing, args),
         output=output,
     )
+
+
+def _pairing(pairing: PairingConfig, args: argparse.Namespace) -> PairingConfig:
+    if args.offset_ms is not None and args.sync == "none":
+        raise ConfigError("--offset-ms shifts timestamps, --sync none ignores them: give one")
+    mode = "offset" if args.offset_ms is not None else args.sync
+    return override(pairing, mode=mode, offset_ms=args.offset_ms, tolerance_ms=args.tolerance_ms)
 
 
 def find_sample(explicit: Path | None) -> Path:
@@ -192,7 +211,56 @@ def _command_demo(args: argparse.Namespace) -> int:
     return EXIT_INTERRUPTED if summary.interrupted else 0
 
 
-COMMANDS = {"run": _command_run, "demo": _command_demo}
+def _command_sync(args: argparse.Namespace) -> int:
+    import json
+
+    import numpy as np
+
+    from pipeline.offset import measure_offset
+    from pipeline.sources import TimedFrame
+    from pipeline.sync import TimestampPairer, default_tolerance_ns
+
+    pairing = override(load_config(args.config).pairing, max_offset_s=args.max_offset_s,
+                       window_s=args.window_s, min_confidence=args.min_confidence)
+    if args.json is not None and not args.json.parent.is_dir():
+        raise ConfigError(f"cannot write {args.json}: folder {args.json.parent} does not exist")
+    estimate, left, right = measure_offset(args.left, args.right, pairing, args.fps)
+    tolerance = int(round(pairing.tolerance_ms * 1e6)) or default_tolerance_ns(1e9 / left.period_ns, 1e9 / right.period_ns)
+    pairer = TimestampPairer(estimate.offset_ns, tolerance)
+    no_image = np.empty((0, 0, 3), np.uint8)
+    stream = [[TimedFrame(i, int(t), no_image) for i, t in enumerate(s.frame_times_ns)] for s in (left, right)]
+    for _ in pairer(*stream):
+        pass
+    stats = pairer.stats
+    res = np.abs(np.asarray(stats.residuals_ns, float)) / 1e6 if stats.residuals_ns else np.zeros(1)
+    figures = {
+        "left": args.left,
+        "right": args.right,
+        "offset_ms": round(estimate.offset_ms, 3),
+        "confidence": round(estimate.confidence, 4),
+        "ncc": round(estimate.ncc, 4),
+        "margin": round(estimate.margin, 4),
+        "pairs": stats.pairs,
+        "dropped_left": stats.dropped_left,
+        "dropped_right": stats.dropped_right,
+        "tolerance_ms": round(tolerance / 1e6, 3),
+        "residual_ms": {"min": round(float(res.min()), 3), "median": round(float(np.median(res)), 3),
+                        "max": round(float(res.max()), 3)},
+        "frames_read": {"left": len(left.frame_times_ns), "right": len(right.frame_times_ns)},
+    }
+    print(f"offset: {estimate.offset_ms:+.1f} ms (add to {args.right}'s timestamps)")
+    print(f"confidence: {estimate.confidence:.2f} (correlation {estimate.ncc:.2f}, margin over the next best {estimate.margin:.2f})")
+    print(f"pairs: {stats.pairs}; unpaired: left {stats.dropped_left}, right {stats.dropped_right} "
+          f"(of {len(left.frame_times_ns)} and {len(right.frame_times_ns)} frames read)")
+    r = figures["residual_ms"]
+    print(f"|residual| after the offset: min {r['min']:.1f} / median {r['median']:.1f} / max {r['max']:.1f} ms "
+          f"(tolerance {tolerance / 1e6:.1f} ms)")
+    if args.json is not None:
+        args.json.write_text(json.dumps(figures, indent=2) + "\n")
+    return 0
+
+
+COMMANDS = {"run": _command_run, "sync": _command_sync, "demo": _command_demo}
 
 
 def _quiet_decoders(verbose: bool) -> None:

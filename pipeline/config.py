@@ -124,13 +124,32 @@ class DetectorConfig:
 
 @dataclass(frozen=True, slots=True)
 class PairingConfig:
-    """`tolerance_ms = 0` means half the shorter of the two streams' frame periods."""
+    """How left and right frames are paired.
 
+    `mode`: `auto` estimates the right stream's time offset from the content first (reading up to
+    `window_s` seconds of each, searching ±`max_offset_s`, refusing below `min_confidence`);
+    `offset` adds `offset_ms` to the right stream's times; `none` pairs frames by index;
+    `default` is `auto` for two video files and the timestamps as they are (offset 0) for image
+    folders, whose timestamps.txt usually comes from one capture clock.
+    `tolerance_ms = 0` means half the shorter of the two streams' frame periods.
+    """
+
+    mode: str = "default"
     offset_ms: float = 0.0
     tolerance_ms: float = 0.0
+    min_confidence: float = 0.2
+    max_offset_s: float = 10.0
+    window_s: float = 60.0
 
     def __post_init__(self) -> None:
+        _check(
+            self.mode in ("default", "auto", "offset", "none"),
+            f"pairing.mode: expected default, auto, offset or none, got {self.mode!r}",
+        )
         _check(self.tolerance_ms >= 0, f"pairing.tolerance_ms: expected >= 0, got {self.tolerance_ms}")
+        _check(0 <= self.min_confidence <= 1, f"pairing.min_confidence: expected 0..1, got {self.min_confidence}")
+        _check(self.max_offset_s > 0, f"pairing.max_offset_s: expected > 0, got {self.max_offset_s}")
+        _check(self.window_s > 0, f"pairing.window_s: expected > 0, got {self.window_s}")
 
 
 @dataclass(frozen=True, slots=True)

@@ -17,6 +17,10 @@ class SourceError(StereoDistanceError):
     """A video, image folder or camera that cannot be opened or read."""
 
 
+class SyncError(StereoDistanceError):
+    """The time offset between two recordings cannot be estimated with confidence."""
+
+
 class DetectorError(StereoDistanceError):
     """A detector that cannot be created or run."""
 

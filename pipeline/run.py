@@ -11,7 +11,7 @@ import logging
 import signal
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,10 +23,11 @@ from pipeline.errors import OutputError, SourceError
 from pipeline.process import Stages, process
 from pipeline.rectify import Rectifier
 from pipeline.sinks.base import Sink
-from pipeline.sources import SideBySideSource, open_source
-from pipeline.sync import PairingStats, TimestampPairer, default_tolerance_ns, pair_hardware
+from pipeline.sources import SideBySideSource, VideoSource, open_source
+from pipeline.offset import measure_offset
+from pipeline.sync import PairingStats, TimestampPairer, default_tolerance_ns, pair_by_index, pair_hardware
 from pipeline.tracking import Tracker
-from pipeline.types import FrameResult
+from pipeline.types import FrameResult, StereoFrame
 
 log = logging.getLogger(__name__)
 
@@ -74,11 +75,17 @@ class Summary:
     def lines(self) -> list[str]:
         p = self.pairing
         n = max(1, self.processed)
+        how = {
+            "auto": f"estimated from the content (confidence {p.confidence or 0:.2f})",
+            "offset": "given",
+            "none": "none: paired by index",
+            "hardware": "none: one side-by-side sensor",
+        }[p.mode]
         out = [
             f"frames read: left {self.frames_left}, right {self.frames_right}; "
             f"corrupt skipped: left {self.skipped_left}, right {self.skipped_right}",
-            f"pairs processed: {self.processed} (offset {p.offset_ns / 1e6:+.1f} ms, tolerance {p.tolerance_ns / 1e6:.1f} ms; "
-            f"unpaired: left {p.dropped_left}, right {p.dropped_right})",
+            f"sync: offset {p.offset_ns / 1e6:+.1f} ms ({how}), tolerance {p.tolerance_ns / 1e6:.1f} ms",
+            f"pairs processed: {self.processed} (unpaired: left {p.dropped_left}, right {p.dropped_right})",
             f"people: {self.people} detections, {self.ranged} ranged, {self.tracks} tracks",
             "ms per frame: " + ", ".join(f"{k} {v / n:.1f}" for k, v in self.stage_ms.items()),
             f"wall time: {self.wall_s:.1f} s ({self.processed / max(self.wall_s, 1e-9):.2f} fps)",
@@ -135,22 +142,44 @@ def _open_sinks(spec: RunSpec, rig: object, stack: contextlib.ExitStack) -> dict
     return sinks
 
 
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM unwinds like Ctrl-C, so the ExitStack finalises every output."""
+class _Stop:
+    """Ctrl-C and SIGTERM as a request to stop between frames.
 
-    def handler(signum: int, frame: object) -> None:
+    Inside `frames()` a signal only sets `requested`, so the frame being written reaches every
+    sink and the outputs stay consistent with each other; a second signal, or one outside the frame
+    loop (e.g. while the offset is estimated), raises KeyboardInterrupt at once.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._deferring = False
+        self._previous: dict[int, object] = {}
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self._deferring and not self.requested:
+            self.requested = True
+            return
         raise KeyboardInterrupt
 
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread: leave signals alone
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    def __enter__(self) -> "_Stop":
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._previous[signum] = signal.signal(signum, self._handle)
+            except ValueError:  # not the main thread: leave signals alone
+                break
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)  # type: ignore[arg-type]
+
+    @contextlib.contextmanager
+    def frames(self) -> Iterator[None]:
+        self._deferring = True
+        try:
+            yield
+        finally:
+            self._deferring = False
 
 
 class _Progress:
@@ -182,7 +211,7 @@ def run(spec: RunSpec) -> Summary:
     cfg = spec.config
     calibration = load_calibration(spec.calib)
     summary = Summary()
-    with contextlib.ExitStack() as stack, _sigterm_as_interrupt():
+    with contextlib.ExitStack() as stack, _Stop() as stop:
         if spec.right is None:
             sbs = stack.enter_context(SideBySideSource(spec.left, spec.fps))
             size, fps_left, fps_right = sbs.size, sbs.fps, sbs.fps
@@ -210,31 +239,30 @@ def run(spec: RunSpec) -> Summary:
         )
         sinks = _open_sinks(spec, rig, stack)
         if spec.right is None:
-            summary.pairing = PairingStats()
+            summary.pairing = PairingStats(mode="hardware")
             counted = [_Counting(sbs)]
             pairs = pair_hardware(counted[0], summary.pairing)  # type: ignore[arg-type]
         else:
-            tolerance = int(cfg.pairing.tolerance_ms * 1e6) or default_tolerance_ns(fps_left, fps_right)
-            pairer = TimestampPairer(offset_ns=int(round(cfg.pairing.offset_ms * 1e6)), tolerance_ns=tolerance)
-            summary.pairing = pairer.stats
             counted = [_Counting(left), _Counting(right)]
-            pairs = pairer(counted[0], counted[1])  # type: ignore[arg-type]
+            pairs = _pair(spec, summary.pairing, sources, counted[0], counted[1], fps_left, fps_right)
         total = _expected_pairs(sources, spec.max_frames)
         progress = _Progress(total, spec.progress)
         track_ids: set[int] = set()
         results = process(pairs, stages)
         try:
-            for result in results:
-                sink_ms = {}
-                for name, sink in sinks.items():
-                    t0 = time.perf_counter()
-                    sink.write(result)
-                    sink_ms[f"sink.{name}"] = (time.perf_counter() - t0) * 1e3
-                summary.add(result, sink_ms)
-                track_ids.update(t.track_id for t in result.tracks)
-                progress.update(summary.processed)
-                if spec.max_frames is not None and summary.processed >= spec.max_frames:
-                    break
+            with stop.frames():
+                for result in results:
+                    sink_ms = {}
+                    for name, sink in sinks.items():
+                        t0 = time.perf_counter()
+                        sink.write(result)
+                        sink_ms[f"sink.{name}"] = (time.perf_counter() - t0) * 1e3
+                    summary.add(result, sink_ms)
+                    track_ids.update(t.track_id for t in result.tracks)
+                    progress.update(summary.processed)
+                    if stop.requested or (spec.max_frames is not None and summary.processed >= spec.max_frames):
+                        break
+            summary.interrupted = stop.requested
         except KeyboardInterrupt:
             summary.interrupted = True
         finally:
@@ -247,6 +275,26 @@ def run(spec: RunSpec) -> Summary:
             summary.skipped_right = sources[-1].skipped
             summary.wall_s = time.monotonic() - t_start
     return summary
+
+
+def _pair(spec: RunSpec, stats: PairingStats, sources: list, left: Iterable, right: Iterable,
+          fps_left: float | None, fps_right: float | None) -> Iterator[StereoFrame]:
+    """Pairs by the configured mode; `auto` estimates the offset first (it reads both files once more)."""
+    cfg = spec.config.pairing
+    mode = cfg.mode
+    if mode == "default":
+        both_videos = all(isinstance(s, VideoSource) for s in sources)
+        mode = "auto" if both_videos else "offset"
+    stats.mode = mode
+    if mode == "none":
+        return pair_by_index(left, right, stats)
+    offset_ns = int(round(cfg.offset_ms * 1e6))
+    if mode == "auto":
+        estimate, _, _ = measure_offset(spec.left, spec.right, cfg, spec.fps)  # type: ignore[arg-type]
+        offset_ns, stats.confidence = estimate.offset_ns, estimate.confidence
+        log.info("estimated offset %+.1f ms (confidence %.2f)", estimate.offset_ms, estimate.confidence)
+    tolerance = int(round(cfg.tolerance_ms * 1e6)) or default_tolerance_ns(fps_left, fps_right)
+    return TimestampPairer(offset_ns, tolerance, stats)(left, right)
 
 
 def _expected_pairs(sources: list, max_frames: int | None) -> int | None:

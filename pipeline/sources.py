@@ -28,7 +28,8 @@ _MAX_CONSECUTIVE_BAD_READS = 25  # a video that fails this often in a row has en
 
 @dataclass(frozen=True, slots=True, eq=False)
 class TimedFrame:
-    """One image of one stream: its index in the stream, its time (ns), BGR uint8 HxWx3."""
+    """One image of one stream: its position in the stream (corrupt frames included), its time
+    (ns), BGR uint8 HxWx3."""
 
     index: int
     timestamp_ns: int
@@ -114,9 +115,10 @@ class VideoSource(FrameSource):
                 log.warning("%s: frame of size %dx%d in a %dx%d video; skipped", self.name, image.shape[1], image.shape[0], *self.size)
                 image = None
                 continue
-            t = self._timestamp_ns(index + self.skipped, last_ns)
+            position = index + self.skipped
+            t = self._timestamp_ns(position, last_ns)
             last_ns = t
-            yield TimedFrame(index, t, image)
+            yield TimedFrame(position, t, image)
             index += 1
             image = None
 
@@ -182,15 +184,13 @@ class ImageFolderSource(FrameSource):
         return image
 
     def __iter__(self) -> Iterator[TimedFrame]:
-        index = 0
-        for path, t in zip(self._files, self._times):
+        for position, (path, t) in enumerate(zip(self._files, self._times)):
             image = self._read(path)
             if image is None or (image.shape[1], image.shape[0]) != self.size:
                 self.skipped += 1
                 log.warning("%s: corrupt or wrongly sized image; skipped", path)
                 continue
-            yield TimedFrame(index, t, image)
-            index += 1
+            yield TimedFrame(position, t, image)
 
 
 def open_source(spec: str | Path, fps: float | None = None) -> FrameSource:

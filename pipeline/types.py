@@ -93,7 +93,8 @@ class StereoRig:
 class StereoFrame:
     """One time-paired left/right image pair (BGR uint8, HxWx3).
 
-    `timestamp_ns` is the left frame's time; `sync_residual_ns` is right − left after the offset.
+    `index` is the left frame's position in the left stream; `timestamp_ns` is the left frame's
+    time; `sync_residual_ns` is right − left after the offset.
     `rectified` says whether left/right are already in the rectified geometry.
     """
 

@@ -59,7 +59,7 @@ def cut_video(src: Path, dst: Path, frames: int, size: tuple[int, int] | None = 
 @pytest.fixture(scope="module")
 def short_pair(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("short")
-    return cut_video(SAMPLE / "left.mp4", root / "left.mp4", 6), cut_video(SAMPLE / "right.mp4", root / "right.mp4", 6)
+    return cut_video(SAMPLE / "left.mp4", root / "left.mp4", 12), cut_video(SAMPLE / "right.mp4", root / "right.mp4", 12)
 
 
 def rrd_verify(path: Path) -> subprocess.CompletedProcess:
@@ -153,15 +153,15 @@ def test_run_writes_all_three_outputs_that_read_back(tmp_path: Path, short_pair:
     proc = cli("run", *short_pair, "--calib", SAMPLE / "calib.yaml", "--rrd", outs["rrd"],
                "--mcap", outs["mcap"], "--jsonl", outs["jsonl"])
     assert proc.returncode == 0, proc.stderr
-    assert "pairs processed: 6" in proc.stdout and "ms per frame:" in proc.stdout
+    assert "pairs processed: 12" in proc.stdout and "ms per frame:" in proc.stdout
     records = [json.loads(line) for line in outs["jsonl"].read_text().splitlines()]
-    assert [r["frame"] for r in records] == list(range(6))
+    assert [r["frame"] for r in records] == list(range(12))
     assert sum(len(r["people"]) for r in records) >= 6
     person = records[-1]["people"][0]
     assert set(person) == {"track_id", "bbox_xyxy", "score", "disparity_px", "xyz_m", "distance_m",
                            "distance_smoothed_m", "sigma_m", "velocity_mps"}
     assert rrd_verify(outs["rrd"]).returncode == 0
-    assert [m["frame"] for m in mcap_tracks(outs["mcap"])] == list(range(6))
+    assert [m["frame"] for m in mcap_tracks(outs["mcap"])] == list(range(12))
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])

@@ -47,11 +47,11 @@ class Once:
 def pairs_of(pairer: TimestampPairer, left: list[TimedFrame], right: list[TimedFrame]) -> list[tuple[int, int, int]]:
     """(left index, right index, residual ns) per formed pair, checking the frames' own identity."""
     out = []
-    for n, sf in enumerate(pairer(left, right)):
+    for sf in pairer(left, right):
         l_side, li = identity(sf.left)
         r_side, ri = identity(sf.right)
         assert (l_side, r_side) == (LEFT, RIGHT)
-        assert sf.index == n
+        assert sf.index == li  # a pair is numbered by its left frame, so unpaired frames leave gaps
         assert sf.timestamp_ns == next(f.timestamp_ns for f in left if f.index == li)
         out.append((li, ri, sf.sync_residual_ns))
     return out
