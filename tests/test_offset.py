@@ -133,6 +133,7 @@ def test_sub_frame_offset_within_a_quarter_frame(tmp_path: Path, frames: dict, s
     lp, rp = write_video(tmp_path / "l.mp4", left, 10 / step), write_video(tmp_path / "r.mp4", right, 10 / step)
     estimate, _, _ = measure_offset(str(lp), str(rp), PairingConfig())
     period = step * PERIOD_NS
+    print(f"sub-frame {phase}/{step}: estimated {estimate.offset_ms:.1f} ms, truth {phase * 100} ms")
     assert abs(estimate.offset_ns - phase * PERIOD_NS) <= period / 4
     scene_l, scene_r = [i * period for i in range(len(left))], [phase * PERIOD_NS + i * period for i in range(len(right))]
     stamps_l, stamps_r = [i * period for i in range(len(left))], [i * period for i in range(len(right))]
