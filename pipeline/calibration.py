@@ -2,8 +2,15 @@
 
 Readers: OpenCV FileStorage YAML/XML (`K1 D1 K2 D2 R T`, or OpenCV's sample names `M1 M2`, in one
 file or split into `intrinsics.yml` + `extrinsics.yml`), KITTI object/tracking `calib/*.txt`
-(`P2`, `P3`) and KITTI raw `calib_cam_to_cam.txt` (`P_rect_02`, `P_rect_03`, `S_rect_02`). The KITTI
-files describe rectified images, so they give a `StereoRig` directly.
+(`P2`, `P3`) and KITTI raw `calib_cam_to_cam.txt` (`P_rect_02`, `P_rect_03`, `S_rect_02`),
+Middlebury `calib.txt` (`cam0`, `cam1`, `doffs`, `baseline` in mm, `width`, `height`) and a ROS
+`camera_info` YAML pair given as `left.yaml,right.yaml` (`camera_matrix`, `distortion_coefficients`,
+`rectification_matrix`, `projection_matrix`). The KITTI and Middlebury files describe rectified
+images, so they give a `StereoRig` directly.
+
+Writers (`write_calibration`, `write_kitti`, `write_middlebury`, `write_ros`) are the readers'
+inverses; the rectified formats (KITTI, Middlebury, ROS projection matrices) are made with the same
+`stereoRectify` as `pipeline.rectify.Rectifier` (zero disparity, alpha 0).
 
 Convention: X_right = R · X_left + T, T in metres; the baseline is |T|.
 
@@ -16,6 +23,8 @@ Middlebury's `doffs` would; `tests/test_kitti.py` re-measures it on the KITTI 20
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,10 +83,14 @@ def load_calibration(spec: str | Path) -> AnyCalibration:
         if not p.is_file():
             raise CalibrationError(f"{p}: no such calibration file")
     if len(parts) == 2:
+        if _is_ros(parts[0]):
+            return _read_ros(parts[0], parts[1])
         return _read_opencv_checked(parts[0], parts[1])
     path = parts[0]
     if path.suffix.lower() == ".txt":
-        return _read_kitti(path)
+        return _read_middlebury(path) if _is_middlebury(path) else _read_kitti(path)
+    if _is_ros(path):
+        raise CalibrationError(f"{path}: one ROS camera_info file describes one camera; expected left.yaml,right.yaml")
     extrinsics = path.with_name("extrinsics" + path.suffix)
     if path.stem == "intrinsics" and extrinsics.is_file():
         return _read_opencv_checked(path, extrinsics)
@@ -216,8 +229,63 @@ def _read_kitti(path: Path) -> RectifiedCalibration:
     )
 
 
-def write_calibration(calibration: Calibration, path: Path) -> None:
-    """Write `calibration` as OpenCV FileStorage YAML that `load_calibration` reads back."""
+def rectification(calibration: Calibration, size: tuple[int, int], alpha: float = 0.0) -> tuple[np.ndarray, ...]:
+    """(R1, R2, P1, P2, Q) of `cv2.stereoRectify` with the flags `pipeline.rectify.Rectifier` uses."""
+    c = calibration
+    R1, R2, P1, P2, Q, _roi1, _roi2 = cv2.stereoRectify(
+        c.K1, c.D1, c.K2, c.D2, tuple(size), c.R, c.T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha
+    )
+    return R1, R2, P1, P2, Q
+
+
+def rectified(calibration: AnyCalibration, size: tuple[int, int] | None = None) -> RectifiedCalibration:
+    """The rectified-image calibration `Rectifier` produces for `calibration` (itself if already rectified)."""
+    if isinstance(calibration, RectifiedCalibration):
+        return calibration
+    size = size or calibration.size
+    if size is None:
+        raise CalibrationError(
+            f"{calibration.source}: image size unknown; expected image_width/image_height to rectify"
+        )
+    _R1, _R2, P1, P2, _Q = rectification(calibration, size)
+    f = float(P1[0, 0])
+    return RectifiedCalibration(
+        focal_px=f,
+        cx_px=float(P1[0, 2]),
+        cy_px=float(P1[1, 2]),
+        baseline_m=float(abs(P2[0, 3]) / f),
+        size=tuple(size),
+        source=calibration.source,
+        disparity_offset_px=float(P2[0, 2] - P1[0, 2]),
+    )
+
+
+def as_raw(calibration: AnyCalibration) -> Calibration:
+    """A rectified calibration as two ideal cameras (no distortion, R = I, T = (−B, 0, 0)).
+
+    The right camera's principal point carries the disparity offset, so rectifying with this model
+    (OpenCV's zero-disparity `stereoRectify`) shifts the right image by the offset and leaves depth
+    unchanged.
+    """
+    if isinstance(calibration, Calibration):
+        return calibration
+    c = calibration
+    k1 = np.array([[c.focal_px, 0.0, c.cx_px], [0.0, c.focal_px, c.cy_px], [0.0, 0.0, 1.0]])
+    k2 = k1.copy()
+    k2[0, 2] += c.disparity_offset_px
+    return Calibration(
+        K1=k1, D1=np.zeros(5), K2=k2, D2=np.zeros(5), R=np.eye(3),
+        T=np.array([-c.baseline_m, 0.0, 0.0]), size=c.size, source=c.source,
+    )
+
+
+def write_calibration(calibration: AnyCalibration, path: Path) -> None:
+    """Write `calibration` as OpenCV FileStorage YAML (or XML, by suffix) that `load_calibration` reads.
+
+    When the image size is known the rectification products `R1 R2 P1 P2 Q` (as `Rectifier` makes
+    them) are written too, for other tools; the reader ignores them and rectifies afresh.
+    """
+    calibration = as_raw(calibration)
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
     if not fs.isOpened():
         raise CalibrationError(f"{path}: cannot write calibration")
@@ -228,5 +296,225 @@ def write_calibration(calibration: Calibration, path: Path) -> None:
         for name in ("K1", "D1", "K2", "D2", "R"):
             fs.write(name, getattr(calibration, name))
         fs.write("T", calibration.T.reshape(3, 1))
+        if calibration.size is not None:
+            for name, m in zip(("R1", "R2", "P1", "P2", "Q"), rectification(calibration, calibration.size)):
+                fs.write(name, m)
     finally:
         fs.release()
+
+
+# --- Middlebury calib.txt -----------------------------------------------------------------------
+
+_MIDDLEBURY_MATRIX = re.compile(r"^\s*\[(.*)\]\s*$")
+
+
+def _is_middlebury(path: Path) -> bool:
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return False
+    return re.search(r"^\s*cam0\s*=", text, re.MULTILINE) is not None
+
+
+def _read_middlebury(path: Path) -> RectifiedCalibration:
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise CalibrationError(f"{path}: cannot read ({e})") from None
+    values: dict[str, str] = {}
+    for line in lines:
+        key, sep, rest = line.partition("=")
+        if sep:
+            values[key.strip()] = rest.strip()
+    missing = [k for k in ("cam0", "cam1", "baseline") if k not in values]
+    if missing:
+        raise CalibrationError(f"{path}: not a Middlebury calib.txt (missing {', '.join(missing)})")
+    cams = []
+    for key in ("cam0", "cam1"):
+        m = _MIDDLEBURY_MATRIX.match(values[key])
+        try:
+            numbers = [float(v) for v in (m.group(1) if m else values[key]).replace(";", " ").split()]
+        except ValueError:
+            numbers = []
+        if len(numbers) != 9:
+            raise CalibrationError(f"{path}: {key} expected a 3x3 matrix [f 0 cx; 0 f cy; 0 0 1], got {values[key]!r}")
+        cams.append(np.array(numbers).reshape(3, 3))
+    try:
+        baseline_mm = float(values["baseline"])
+        doffs = float(values.get("doffs", cams[1][0, 2] - cams[0][0, 2]))
+        size = (int(values["width"]), int(values["height"])) if "width" in values and "height" in values else None
+    except ValueError as e:
+        raise CalibrationError(f"{path}: unreadable number ({e})") from None
+    f = float(cams[0][0, 0])
+    if not f > 0:
+        raise CalibrationError(f"{path}: cam0 expected a positive focal length, got {f}")
+    if not baseline_mm > 0:
+        raise CalibrationError(f"{path}: baseline expected positive millimetres, got {baseline_mm}")
+    return RectifiedCalibration(
+        focal_px=f,
+        cx_px=float(cams[0][0, 2]),
+        cy_px=float(cams[0][1, 2]),
+        baseline_m=baseline_mm / 1000.0,
+        size=size,
+        source=str(path),
+        disparity_offset_px=doffs,
+    )
+
+
+def write_middlebury(calibration: AnyCalibration, path: Path, ndisp: int | None = None) -> None:
+    """Middlebury `calib.txt` of the rectified images (raw calibrations are rectified first).
+
+    `ndisp` (the disparity search bound Middlebury states) defaults to a quarter of the width,
+    rounded up to 16: the calibration alone does not know the scene.
+    """
+    c = rectified(calibration)
+    f, cx, cy = c.focal_px, c.cx_px, c.cy_px
+    lines = [
+        f"cam0=[{f:.6g} 0 {cx:.6g}; 0 {f:.6g} {cy:.6g}; 0 0 1]",
+        f"cam1=[{f:.6g} 0 {cx + c.disparity_offset_px:.6g}; 0 {f:.6g} {cy:.6g}; 0 0 1]",
+        f"doffs={c.disparity_offset_px:.6g}",
+        f"baseline={c.baseline_m * 1000.0:.6g}",
+    ]
+    if c.size is not None:
+        width = c.size[0]
+        lines += [f"width={c.size[0]}", f"height={c.size[1]}"]
+        lines.append(f"ndisp={ndisp or 16 * math.ceil(width / 4 / 16)}")
+    elif ndisp:
+        lines.append(f"ndisp={ndisp}")
+    lines.append("isint=0")
+    _write_text(path, "\n".join(lines) + "\n")
+
+
+# --- KITTI --------------------------------------------------------------------------------------
+
+
+def write_kitti(calibration: AnyCalibration, path: Path) -> None:
+    """KITTI object-style `calib/*.txt` (`P0`..`P3`, `R0_rect`) of the rectified images.
+
+    The reader adds `KITTI_DISPARITY_OFFSET_PX` (a property of KITTI's own images); the writer takes
+    it off again, so that writing and reading give back the same rig. The image size is not part
+    of this format and is lost.
+    """
+    c = rectified(calibration)
+    f = c.focal_px
+    left = np.array([[f, 0.0, c.cx_px, 0.0], [0.0, f, c.cy_px, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    right = left.copy()
+    right[0, 2] += c.disparity_offset_px - KITTI_DISPARITY_OFFSET_PX
+    right[0, 3] = -f * c.baseline_m
+
+    def row(name: str, m: np.ndarray) -> str:
+        return f"{name}: " + " ".join(f"{v:.12e}" for v in m.ravel())
+
+    lines = [row("P0", left), row("P1", right), row("P2", left), row("P3", right), row("R0_rect", np.eye(3))]
+    _write_text(path, "\n".join(lines) + "\n")
+
+
+# --- ROS camera_info ----------------------------------------------------------------------------
+
+
+def _is_ros(path: Path) -> bool:
+    if path.suffix.lower() not in (".yaml", ".yml"):
+        return False
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return False
+    # OpenCV's own single-camera files use the same key, but as an `!!opencv-matrix` under a %YAML header
+    if text.lstrip().startswith("%YAML"):
+        return False
+    return re.search(r"^camera_matrix\s*:\s*\n\s+rows\s*:", text, re.MULTILINE) is not None
+
+
+def _ros_matrix(fs: cv2.FileStorage, name: str, shape: tuple[int, int] | None, path: Path) -> np.ndarray:
+    node = fs.getNode(name)
+    if node.empty():
+        raise CalibrationError(f"{path}: missing {name}")
+    data = node.getNode("data") if node.isMap() else node
+    if data.empty() or not data.isSeq():
+        raise CalibrationError(f"{path}: {name} expected a map with rows, cols and data, got no data list")
+    values = np.array([data.at(i).real() for i in range(data.size())], np.float64)
+    if shape is None:
+        return values
+    if values.size != shape[0] * shape[1]:
+        raise CalibrationError(f"{path}: {name} expected {shape[0]}x{shape[1]} values, got {values.size}")
+    return values.reshape(shape)
+
+
+def _read_ros_camera(path: Path) -> tuple[np.ndarray, ...]:
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError):
+        raise CalibrationError(f"{path}: not a ROS camera_info YAML file") from None
+    if not fs.isOpened():
+        raise CalibrationError(f"{path}: not a ROS camera_info YAML file")
+    try:
+        k = _ros_matrix(fs, "camera_matrix", (3, 3), path)
+        d = _ros_matrix(fs, "distortion_coefficients", None, path)
+        r = _ros_matrix(fs, "rectification_matrix", (3, 3), path)
+        p = _ros_matrix(fs, "projection_matrix", (3, 4), path)
+        w, h = fs.getNode("image_width"), fs.getNode("image_height")
+        size = (int(w.real()), int(h.real())) if not w.empty() and not h.empty() else None
+    except (cv2.error, SystemError):
+        raise CalibrationError(f"{path}: not a ROS camera_info YAML file") from None
+    finally:
+        fs.release()
+    if not (k[0, 0] > 0 and k[1, 1] > 0 and abs(k[2, 2] - 1) < 1e-9):
+        raise CalibrationError(f"{path}: camera_matrix is not a camera matrix (need fx, fy > 0 and K[2,2] = 1)")
+    if abs(np.linalg.det(r) - 1) > 1e-3:
+        raise CalibrationError(f"{path}: rectification_matrix is not a rotation (det = {np.linalg.det(r):.4f})")
+    return k, d if d.size else np.zeros(5), r, p, size  # type: ignore[return-value]
+
+
+def _read_ros(left: Path, right: Path) -> Calibration:
+    """ROS stereo: X_rect = R_i · X_i, and the rectified right camera sits B along +x, so
+    X_right = R2ᵀ (R1 · X_left − (B, 0, 0)), with B = (P1[0,3] − P2[0,3]) / P2[0,0]."""
+    k1, d1, r1, p1, size1 = _read_ros_camera(left)
+    k2, d2, r2, p2, size2 = _read_ros_camera(right)
+    if size1 != size2:
+        raise CalibrationError(f"{right}: image size {size2} differs from {left}'s {size1}")
+    if not p2[0, 0] > 0:
+        raise CalibrationError(f"{right}: projection_matrix expected a positive focal length, got {p2[0, 0]}")
+    baseline = (p1[0, 3] - p2[0, 3]) / p2[0, 0]
+    if not baseline > 0:
+        raise CalibrationError(
+            f"{right}: projection_matrix expected Tx = -fx·B < 0 for the right camera, got Tx = {p2[0, 3]}"
+        )
+    R = r2.T @ r1
+    T = -r2.T @ np.array([baseline, 0.0, 0.0])
+    return Calibration(K1=k1, D1=d1, K2=k2, D2=d2, R=R, T=T, size=size1, source=f"{left},{right}")
+
+
+def _ros_yaml(name: str, size: tuple[int, int], k: np.ndarray, d: np.ndarray, r: np.ndarray, p: np.ndarray) -> str:
+    def block(key: str, m: np.ndarray, rows: int, cols: int) -> str:
+        data = ", ".join(f"{v:.12g}" for v in np.asarray(m, np.float64).ravel())
+        return f"{key}:\n  rows: {rows}\n  cols: {cols}\n  data: [{data}]\n"
+
+    d = np.asarray(d, np.float64).ravel()
+    model = "plumb_bob" if d.size <= 5 else "rational_polynomial"
+    if d.size < 5:
+        d = np.r_[d, np.zeros(5 - d.size)]
+    return (
+        f"image_width: {size[0]}\nimage_height: {size[1]}\ncamera_name: {name}\n"
+        + block("camera_matrix", k, 3, 3)
+        + f"distortion_model: {model}\n"
+        + block("distortion_coefficients", d, 1, d.size)
+        + block("rectification_matrix", r, 3, 3)
+        + block("projection_matrix", p, 3, 4)
+    )
+
+
+def write_ros(calibration: AnyCalibration, left: Path, right: Path) -> None:
+    """A ROS `camera_info` YAML pair (camera_calibration_parsers layout); needs the image size."""
+    c = as_raw(calibration)
+    if c.size is None:
+        raise CalibrationError(f"{c.source}: image size unknown; ROS camera_info needs image_width/image_height")
+    R1, R2, P1, P2, _Q = rectification(c, c.size)
+    _write_text(left, _ros_yaml("left", c.size, c.K1, c.D1, R1, P1))
+    _write_text(right, _ros_yaml("right", c.size, c.K2, c.D2, R2, P2))
+
+
+def _write_text(path: Path, text: str) -> None:
+    try:
+        Path(path).write_text(text)
+    except OSError as e:
+        raise CalibrationError(f"{path}: cannot write calibration ({e.strerror})") from None

@@ -23,8 +23,16 @@ def _check(condition: bool, message: str) -> None:
 
 @dataclass(frozen=True, slots=True)
 class DisparityConfig:
-    """`num_disparities = 0` picks the range from the rig and `min_distance_m`."""
+    """`num_disparities = 0` picks the range from the rig and `min_distance_m`.
 
+    `region = "boxes"` (the fast default) matches only the people's boxes plus the search margin,
+    and a dense map at `dense_scale` of the resolution every `dense_every` frames for the viewer;
+    `region = "full"` matches every frame whole.
+    """
+
+    region: str = "boxes"
+    dense_every: int = 5
+    dense_scale: float = 0.5
     method: str = "sgbm"  # sgbm | bm
     mode: str = "sgbm"  # for SGBM: sgbm | 3way | hh | hh4
     block_size: int = 5
@@ -36,6 +44,9 @@ class DisparityConfig:
     disp12_max_diff: int = 1
 
     def __post_init__(self) -> None:
+        _check(self.region in ("boxes", "full"), f"disparity.region: expected boxes or full, got {self.region!r}")
+        _check(self.dense_every >= 0, f"disparity.dense_every: expected >= 0 (0: never), got {self.dense_every}")
+        _check(0 < self.dense_scale <= 1, f"disparity.dense_scale: expected a fraction in (0, 1], got {self.dense_scale}")
         _check(self.method in ("sgbm", "bm"), f"disparity.method: expected sgbm or bm, got {self.method!r}")
         _check(
             self.mode in ("sgbm", "3way", "hh", "hh4"),
@@ -116,10 +127,14 @@ class TrackingConfig:
 
 @dataclass(frozen=True, slots=True)
 class DetectorConfig:
-    """`options` go to the detector's factory (e.g. `upscale` for hog, `path` for boxes)."""
+    """`options` go to the detector's factory (e.g. `min_height_px` for hog, `path` for boxes)."""
 
     name: str = "hog"
     options: dict[str, Any] = field(default_factory=dict)
+    every: int = 1  # run the detector every N frames; the tracker carries the boxes in between
+
+    def __post_init__(self) -> None:
+        _check(self.every >= 1, f"detector.every: expected >= 1, got {self.every}")
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,4 +1,4 @@
-"""Stereo pairs → FrameResults: rectify, disparity, detect, range, track. The whole pipeline.
+"""Stereo pairs → FrameResults: rectify, detect, disparity, range, track. The whole pipeline.
 
 `process` is a generator so tests and tools consume results directly; it neither reads files nor
 writes outputs. Each result carries the wall time of every stage in `timings_ms`.
@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+import itertools
+from dataclasses import dataclass, field
 
 import cv2
 
 from detectors.base import Detector
-from pipeline.config import RangingConfig
+from pipeline.config import DisparityConfig, RangingConfig
 from pipeline.disparity import DisparityMatcher
 from pipeline.ranging import locate
 from pipeline.rectify import Rectifier
@@ -30,25 +31,39 @@ class Stages:
     detector: Detector
     ranging: RangingConfig
     tracker: Tracker
+    disparity: DisparityConfig = field(default_factory=DisparityConfig)
+    detect_every: int = 1
 
 
 def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResult]:
+    """Per pair: rectify, detect (or carry the tracks' boxes on skipped frames), disparity (the
+    boxes only, plus a coarse dense map now and then, or the full frame), range, track."""
     rig = stages.rectifier.rig
     clock = time.perf_counter
     source = iter(frames)
-    while True:
+    dcfg = stages.disparity
+    for k in itertools.count():
         t0 = clock()
         frame = next(source, None)
         if frame is None:
             return
         t1 = clock()
         rect = stages.rectifier(frame)
-        t2 = clock()
         left_grey = cv2.cvtColor(rect.left, cv2.COLOR_BGR2GRAY)
         right_grey = cv2.cvtColor(rect.right, cv2.COLOR_BGR2GRAY)
-        disparity = stages.matcher(left_grey, right_grey)
+        t2 = clock()
+        if k % stages.detect_every == 0:
+            detections = stages.detector(rect.left, frame_index=frame.index)
+        else:
+            detections = stages.tracker.carry(frame.timestamp_ns)
         t3 = clock()
-        detections = stages.detector(rect.left, frame_index=frame.index)
+        if dcfg.region == "full":
+            disparity = stages.matcher(left_grey, right_grey)
+        else:
+            dense = None
+            if dcfg.dense_every and k % dcfg.dense_every == 0:
+                dense = stages.matcher.dense(left_grey, right_grey, dcfg.dense_scale)
+            disparity = stages.matcher.regions(left_grey, right_grey, [d.xyxy_px for d in detections], into=dense)
         t4 = clock()
         observations = locate(detections, disparity, rig, stages.ranging, left_grey, right_grey)
         t5 = clock()
@@ -63,10 +78,10 @@ def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResu
             people=tuple(people),
             tracks=tuple(tracks),
             timings_ms={
-                "read+pair": (t1 - t0) * 1e3,
-                "rectify": (t2 - t1) * 1e3,
-                "disparity": (t3 - t2) * 1e3,
-                "detect": (t4 - t3) * 1e3,
+                "wait": (t1 - t0) * 1e3,  # for the next pair (read, paired, rectified ahead when prefetched)
+                "rectify": (t2 - t1) * 1e3,  # with the grey conversion; ~0 for the remap when done ahead
+                "detect": (t3 - t2) * 1e3,
+                "disparity": (t4 - t3) * 1e3,
                 "range": (t5 - t4) * 1e3,
                 "track": (t6 - t5) * 1e3,
             },

@@ -7,6 +7,7 @@ sink is closed through one ExitStack whatever happens: end of input, an error, C
 from __future__ import annotations
 
 import contextlib
+from collections import deque
 import logging
 import signal
 import sys
@@ -25,6 +26,7 @@ from pipeline.rectify import Rectifier
 from pipeline.sinks.base import Sink
 from pipeline.sources import SideBySideSource, VideoSource, open_source
 from pipeline.offset import measure_offset
+from pipeline.overlap import SinkWriter, prefetch
 from pipeline.sync import PairingStats, TimestampPairer, default_tolerance_ns, pair_by_index, pair_hardware
 from pipeline.tracking import Tracker
 from pipeline.types import FrameResult, StereoFrame
@@ -64,9 +66,11 @@ class Summary:
     wall_s: float = 0.0
     pairing: PairingStats = field(default_factory=PairingStats)
     stage_ms: dict[str, float] = field(default_factory=dict)
+    done_s: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # when each result came out
 
     def add(self, result: FrameResult, sink_ms: dict[str, float]) -> None:
         self.processed += 1
+        self.done_s.append(time.monotonic())
         self.people += len(result.people)
         self.ranged += sum(1 for p in result.people if p.observation.position_m is not None)
         for name, ms in (result.timings_ms | sink_ms).items():
@@ -76,7 +80,7 @@ class Summary:
         p = self.pairing
         n = max(1, self.processed)
         how = {
-            "auto": f"estimated from the content (confidence {p.confidence or 0:.2f})",
+            "auto": f"estimated from the content, confidence {p.confidence or 0:.2f}",
             "offset": "given",
             "none": "none: paired by index",
             "hardware": "none: one side-by-side sensor",
@@ -236,6 +240,8 @@ def run(spec: RunSpec) -> Summary:
             detector=detectors.create(cfg.detector.name, **detector_options),
             ranging=cfg.ranging,
             tracker=Tracker(rig, cfg.tracking),
+            disparity=cfg.disparity,
+            detect_every=cfg.detector.every,
         )
         sinks = _open_sinks(spec, rig, stack)
         if spec.right is None:
@@ -248,16 +254,19 @@ def run(spec: RunSpec) -> Summary:
         total = _expected_pairs(sources, spec.max_frames)
         progress = _Progress(total, spec.progress)
         track_ids: set[int] = set()
-        results = process(pairs, stages)
+        # reading, pairing and rectifying run one thread ahead; writing runs one thread behind
+        ahead_ms: dict[str, float] = {}
+        ahead = prefetch(_timed_rectified(pairs, rectifier, ahead_ms), depth=2)
+        results = process(ahead, stages)
+        image_sinks = any(name in sinks for name in ("rerun", "mcap"))
+        writer = SinkWriter(
+            sinks, cfg.output.jpeg_quality, lambda i: image_sinks and i % cfg.output.image_every == 0
+        )
         try:
             with stop.frames():
                 for result in results:
-                    sink_ms = {}
-                    for name, sink in sinks.items():
-                        t0 = time.perf_counter()
-                        sink.write(result)
-                        sink_ms[f"sink.{name}"] = (time.perf_counter() - t0) * 1e3
-                    summary.add(result, sink_ms)
+                    writer.write(result)
+                    summary.add(result, {})
                     track_ids.update(t.track_id for t in result.tracks)
                     progress.update(summary.processed)
                     if stop.requested or (spec.max_frames is not None and summary.processed >= spec.max_frames):
@@ -267,14 +276,35 @@ def run(spec: RunSpec) -> Summary:
             summary.interrupted = True
         finally:
             results.close()
-            progress.close()
-            summary.tracks = len(track_ids)
-            summary.frames_left = counted[0].count
-            summary.frames_right = counted[-1].count
-            summary.skipped_left = sources[0].skipped
-            summary.skipped_right = sources[-1].skipped
-            summary.wall_s = time.monotonic() - t_start
+            ahead.close()  # stop the reading thread before the sources are released
+            try:
+                writer.close()  # writes every result still queued
+            finally:
+                for name, ms in (ahead_ms | writer.stage_ms).items():
+                    summary.stage_ms[name] = summary.stage_ms.get(name, 0.0) + ms
+                progress.close()
+                summary.tracks = len(track_ids)
+                summary.frames_left = counted[0].count
+                summary.frames_right = counted[-1].count
+                summary.skipped_left = sources[0].skipped
+                summary.skipped_right = sources[-1].skipped
+                summary.wall_s = time.monotonic() - t_start
     return summary
+
+
+def _timed_rectified(pairs: Iterator[StereoFrame], rectifier: Rectifier, ms: dict[str, float]) -> Iterator[StereoFrame]:
+    """Rectified pairs, with the time spent reading+pairing and remapping added to `ms`."""
+    ms.update({"read+pair": 0.0, "remap": 0.0})
+    while True:
+        t0 = time.perf_counter()
+        frame = next(pairs, None)
+        t1 = time.perf_counter()
+        if frame is None:
+            return
+        rect = rectifier(frame)
+        ms["read+pair"] += (t1 - t0) * 1e3
+        ms["remap"] += (time.perf_counter() - t1) * 1e3
+        yield rect
 
 
 def _pair(spec: RunSpec, stats: PairingStats, sources: list, left: Iterable, right: Iterable,

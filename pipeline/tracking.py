@@ -16,7 +16,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
 from pipeline.config import TrackingConfig
-from pipeline.types import Observation, Person, StereoRig, Track
+from pipeline.types import Detection, Observation, Person, StereoRig, Track
 
 _NEW_TRACK_SPEED_SIGMA_MPS = 1.5  # walking pace: the prior on a new track's velocity
 _MIN_IOU = 0.3
@@ -41,6 +41,7 @@ class _Tracked:
         self.hits, self.misses = 1, 0
         self.confirmed = False
         self.box = obs.detection.xyxy_px
+        self.score = obs.detection.score
 
     def predict(self, t_ns: int, accel_sigma: float) -> None:
         dt = (t_ns - self.last_ns) / 1e9
@@ -92,6 +93,26 @@ class Tracker:
         lateral = z * self.config.lateral_sigma_px / self.rig.focal_px
         return np.diag([lateral**2 + (sz * x / z) ** 2, lateral**2 + (sz * y / z) ** 2, sz**2])
 
+    def carry(self, t_ns: int) -> list[Detection]:
+        """Boxes of the confirmed tracks moved to time `t_ns` (for frames the detector skips): the
+        last box shifted by the projected motion of the predicted position and scaled by depth."""
+        out = []
+        for tr in self._tracks:
+            if not tr.confirmed:
+                continue
+            dt = (t_ns - tr.last_ns) / 1e9
+            x = tr.kf.x.ravel()
+            now, then = x[:3] + x[3:] * dt, x[:3]
+            if now[2] <= 0 or then[2] <= 0:
+                continue
+            (u0, v0), (u1, v1) = self.rig.project(tuple(then)), self.rig.project(tuple(now))
+            scale = then[2] / now[2]
+            x1, y1, x2, y2 = tr.box
+            cx, cy = (x1 + x2) / 2 + u1 - u0, (y1 + y2) / 2 + v1 - v0
+            hw, hh = (x2 - x1) * scale / 2, (y2 - y1) * scale / 2
+            out.append(Detection((cx - hw, cy - hh, cx + hw, cy + hh), tr.score))
+        return out
+
     def update(self, observations: list[Observation], t_ns: int) -> tuple[list[Person], list[Track]]:
         cfg = self.config
         max_age_ns = int(cfg.max_age_s * 1e9)
@@ -123,6 +144,7 @@ class Tracker:
             tr.misses = 0
             tr.last_hit_ns = t_ns
             tr.box = obs.detection.xyxy_px
+            tr.score = obs.detection.score
         # unranged people borrow the id of an unmatched track they overlap, without updating it
         free = [tr for tr in self._tracks if tr not in assigned.values()]
         for i, obs in enumerate(observations):

@@ -7,6 +7,7 @@ in the rectified left camera frame (x right, y down, z forward, origin at the op
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -112,9 +113,14 @@ class StereoFrame:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Disparity:
-    """Left-referenced disparity in float32 pixels, NaN where invalid (never SGBM's ×16 int16)."""
+    """Left-referenced disparity in float32 pixels, NaN where invalid (never SGBM's ×16 int16).
+
+    `coverage` is the fraction of the image the matcher was run on (1 for a full frame; less when
+    only the people's boxes were matched), so a silent fall-back to full frames can be caught.
+    """
 
     values_px: np.ndarray
+    coverage: float = 1.0
 
     @property
     def valid_fraction(self) -> float:
@@ -198,8 +204,9 @@ class Person:
 class FrameResult:
     """Everything the pipeline knows about one pair, as the sinks receive it.
 
-    `image` is the rectified left BGR image; `tracks` holds every confirmed live track (including
-    ones coasting through a miss); `timings_ms` is per-stage wall time for this frame.
+    `image` is the rectified left BGR image, `jpeg` its JPEG encoding when one was made for the
+    sinks to share; `tracks` holds every confirmed live track (including ones coasting through a
+    miss); `timings_ms` is per-stage wall time for this frame.
     """
 
     index: int
@@ -210,7 +217,11 @@ class FrameResult:
     people: tuple[Person, ...]
     tracks: tuple[Track, ...]
     timings_ms: dict[str, float] = field(default_factory=dict)
+    jpeg: bytes | None = None
 
     @property
     def sync_ms(self) -> float:
         return self.sync_residual_ns / 1e6
+
+    def with_jpeg(self, jpeg: bytes) -> "FrameResult":
+        return dataclasses.replace(self, jpeg=jpeg)

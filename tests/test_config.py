@@ -63,6 +63,10 @@ BAD = [
     (TrackingConfig, "lateral_sigma_px", {"lateral_sigma_px": -2.0}),
     (PairingConfig, "tolerance_ms", {"tolerance_ms": -1.0}),
     (PairingConfig, "mode", {"mode": "sometimes"}),
+    (DisparityConfig, "region", {"region": "everywhere"}),
+    (DisparityConfig, "dense_every", {"dense_every": -1}),
+    (DisparityConfig, "dense_scale", {"dense_scale": 0.0}),
+    (DetectorConfig, "every", {"every": 0}),
     (PairingConfig, "min_confidence", {"min_confidence": 1.5}),
     (PairingConfig, "max_offset_s", {"max_offset_s": 0.0}),
     (PairingConfig, "window_s", {"window_s": -3.0}),
@@ -129,7 +133,7 @@ def test_every_validator_has_a_negative_case() -> None:
 @pytest.mark.parametrize("cls, name, bad", BAD, ids=lambda v: v.__name__ if isinstance(v, type) else None)
 def test_validator_applies_when_loading(tmp_path: Path, cls: type, name: str, bad: dict) -> None:
     table = {DisparityConfig: "disparity", RangingConfig: "ranging", TrackingConfig: "tracking",
-             PairingConfig: "pairing", OutputConfig: "output"}[cls]
+             PairingConfig: "pairing", OutputConfig: "output", DetectorConfig: "detector"}[cls]
     lines = [f"[{table}]"] + [f"{key} = {toml_value(value)}" for key, value in bad.items()]
     path = write(tmp_path, "\n".join(lines) + "\n")
     with pytest.raises(ConfigError) as e:

@@ -388,15 +388,20 @@ def tracks_message(result: FrameResult) -> dict[str, Any]:
 
 
 def image_message(result: FrameResult, jpeg_quality: int) -> dict[str, Any]:
-    """`foxglove.CompressedImage` of the rectified left image (BGR uint8) as base64 JPEG."""
-    ok, jpeg = cv2.imencode(".jpg", result.image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-    if not ok:
-        shape = getattr(result.image, "shape", None)
-        raise OutputError(f"cannot JPEG-encode frame {result.index}: expected a BGR uint8 image, got {shape}")
+    """`foxglove.CompressedImage` of the rectified left image (BGR uint8) as base64 JPEG (the
+    run's shared `result.jpeg` when there is one)."""
+    if result.jpeg is not None:
+        data = result.jpeg
+    else:
+        ok, jpeg = cv2.imencode(".jpg", result.image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        if not ok:
+            shape = getattr(result.image, "shape", None)
+            raise OutputError(f"cannot JPEG-encode frame {result.index}: expected a BGR uint8 image, got {shape}")
+        data = jpeg.tobytes()
     return {
         "timestamp": stamp(result.timestamp_ns),
         "frame_id": FRAME_ID,
-        "data": base64.b64encode(jpeg.tobytes()).decode("ascii"),
+        "data": base64.b64encode(data).decode("ascii"),
         "format": "jpeg",
     }
 

@@ -247,7 +247,7 @@ class RerunSink:
             raise RuntimeError("RerunSink.write called outside its `with` block")
         self._set_time(stream, result)
         if result.index % self.image_every == 0:
-            self._log_image(stream, result.image)
+            self._log_image(stream, result)
         self._log_boxes(stream, result)
         self._log_people_3d(stream, result.tracks)
         self._log_distances(stream, result)
@@ -273,9 +273,11 @@ class RerunSink:
         else:
             stream.set_time(TIMELINE_VIDEO, duration=np.timedelta64(t_ns, "ns"))
 
-    def _log_image(self, stream: rr.RecordingStream, image_bgr: np.ndarray) -> None:
-        # cv2 encodes from BGR, so the JPEG's colours are right without a conversion
-        stream.log(ENTITY_IMAGE, rr.EncodedImage(contents=self._jpeg(image_bgr), media_type="image/jpeg"))
+    def _log_image(self, stream: rr.RecordingStream, result: FrameResult) -> None:
+        # cv2 encodes from BGR, so the JPEG's colours are right without a conversion; a JPEG the
+        # run already made for all sinks is used as it is
+        jpeg = result.jpeg if result.jpeg is not None else self._jpeg(result.image)
+        stream.log(ENTITY_IMAGE, rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
 
     def _jpeg(self, image_bgr: np.ndarray) -> bytes:
         ok, buf = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
