@@ -16,16 +16,20 @@ _PERSON_IN_WINDOW_H = 0.80
 
 
 class HogDetector:
-    """`min_height_px`: the smallest person to find; the image is upscaled so they fill the window."""
+    """`min_height_px`: the smallest person to find; the image is upscaled so they fill the window.
+
+    Defaults (grey, pyramid step 1.1) were chosen on the bundled sample: against colour and step
+    1.05 they find 93 % instead of 95 % of the people in half the time (111 vs 240 ms a frame).
+    """
 
     def __init__(
         self,
         min_height_px: float = 60.0,
         max_height_px: float = 10_000.0,
-        scale: float = 1.05,
+        scale: float = 1.1,
         stride_px: int = 8,
         score_threshold: float = 0.3,
-        grey: bool = False,
+        grey: bool = True,
     ) -> None:
         if min_height_px <= 0 or max_height_px <= min_height_px:
             raise DetectorError(f"hog: expected 0 < min_height_px < max_height_px, got {min_height_px}, {max_height_px}")

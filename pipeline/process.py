@@ -52,7 +52,8 @@ def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResu
         left_grey = cv2.cvtColor(rect.left, cv2.COLOR_BGR2GRAY)
         right_grey = cv2.cvtColor(rect.right, cv2.COLOR_BGR2GRAY)
         t2 = clock()
-        if k % stages.detect_every == 0:
+        detected = k % stages.detect_every == 0
+        if detected:
             detections = stages.detector(rect.left, frame_index=frame.index)
         else:
             detections = stages.tracker.carry(frame.timestamp_ns)
@@ -67,7 +68,7 @@ def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResu
         t4 = clock()
         observations = locate(detections, disparity, rig, stages.ranging, left_grey, right_grey)
         t5 = clock()
-        people, tracks = stages.tracker.update(observations, frame.timestamp_ns)
+        people, tracks = stages.tracker.update(observations, frame.timestamp_ns, detected)
         t6 = clock()
         yield FrameResult(
             index=frame.index,

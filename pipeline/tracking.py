@@ -94,11 +94,12 @@ class Tracker:
         return np.diag([lateral**2 + (sz * x / z) ** 2, lateral**2 + (sz * y / z) ** 2, sz**2])
 
     def carry(self, t_ns: int) -> list[Detection]:
-        """Boxes of the confirmed tracks moved to time `t_ns` (for frames the detector skips): the
-        last box shifted by the projected motion of the predicted position and scaled by depth."""
+        """Boxes of the tracks the detector saw last time, moved to time `t_ns` (for frames it
+        skips): the last box shifted by the projected motion of the predicted position and scaled
+        by depth."""
         out = []
         for tr in self._tracks:
-            if not tr.confirmed:
+            if tr.misses:  # only people the detector saw the last time it ran
                 continue
             dt = (t_ns - tr.last_ns) / 1e9
             x = tr.kf.x.ravel()
@@ -113,7 +114,12 @@ class Tracker:
             out.append(Detection((cx - hw, cy - hh, cx + hw, cy + hh), tr.score))
         return out
 
-    def update(self, observations: list[Observation], t_ns: int) -> tuple[list[Person], list[Track]]:
+    def update(
+        self, observations: list[Observation], t_ns: int, detected: bool = True
+    ) -> tuple[list[Person], list[Track]]:
+        """`detected=False` for frames whose boxes were carried (`carry`), not detected: they
+        refine the tracks they came from, but count as neither hits nor misses, and give no
+        births — only the detector can confirm a person or let one go."""
         cfg = self.config
         max_age_ns = int(cfg.max_age_s * 1e9)
         # expire before associating: after a gap with no update calls (frames the pairer dropped),
@@ -140,11 +146,12 @@ class Tracker:
         for i, tr in assigned.items():
             obs = observations[i]
             tr.kf.update(np.asarray(obs.position_m).reshape(3, 1), R=self._measurement_noise(obs))
-            tr.hits += 1
-            tr.misses = 0
-            tr.last_hit_ns = t_ns
             tr.box = obs.detection.xyxy_px
-            tr.score = obs.detection.score
+            if detected:  # a carried box measures depth again but is no evidence the person is there
+                tr.hits += 1
+                tr.misses = 0
+                tr.last_hit_ns = t_ns
+                tr.score = obs.detection.score
         # unranged people borrow the id of an unmatched track they overlap, without updating it
         free = [tr for tr in self._tracks if tr not in assigned.values()]
         for i, obs in enumerate(observations):
@@ -154,9 +161,9 @@ class Tracker:
                     assigned[i] = best
                     free.remove(best)
         for tr in self._tracks:
-            if tr.last_hit_ns != t_ns:
+            if detected and tr.last_hit_ns != t_ns:
                 tr.misses += 1
-        for i in ranged:
+        for i in ranged if detected else ():
             if i not in assigned:
                 r = self._measurement_noise(observations[i])
                 tr = _Tracked(self._next_id, observations[i], t_ns, r)

@@ -270,3 +270,49 @@ def test_tracker_does_not_mutate_input() -> None:
         assert observations == snapshot
         assert [id(o) for o in observations] == ids
         assert [p.observation for p in people] == snapshot
+
+
+# --- frames the detector skips: the tracks carry the boxes -------------------------------------
+
+
+def _walker_obs(t: float, box_w: float = 30.0) -> Observation:
+    """A person 10 m away walking right at 1 m/s: 3D position and a box that agree."""
+    x, z = -1.0 + 1.0 * t, 10.0
+    u, v = RIG.project((x, 0.0, z))
+    h = RIG.focal_px * 1.7 / z
+    det = Detection((u - box_w / 2, v - h / 2, u + box_w / 2, v + h / 2), 2.0)
+    return Observation(det, disparity_px=RIG.disparity_px(z), position_m=(x, 0.0, z), sigma_m=0.05)
+
+
+def test_carried_boxes_follow_the_track_and_do_not_keep_it_alive() -> None:
+    tracker = Tracker(RIG, TrackingConfig(min_hits=3, max_age_s=0.5))
+    dt_ns = 100_000_000
+    for k in range(8):  # detected every frame: confirmed, velocity learnt
+        tracker.update([_walker_obs(k * 0.1)], k * dt_ns)
+    (carried,) = tracker.carry(8 * dt_ns)
+    truth = _walker_obs(0.8).detection.xyxy_px
+    assert all(abs(a - b) < 3.0 for a, b in zip(carried.xyxy_px, truth))
+    # the person leaves: carried boxes alone must not keep the track alive past max_age_s
+    t = 8
+    alive = []
+    for _ in range(10):
+        boxes = tracker.carry(t * dt_ns)
+        obs = [Observation(b, position_m=(0.0, 0.0, 10.0), sigma_m=0.05, disparity_px=21.0) for b in boxes]
+        _, live = tracker.update(obs, t * dt_ns, detected=False)
+        alive.append(bool(live))
+        t += 1
+        _, live = tracker.update([], t * dt_ns)  # a detector frame that sees nobody
+        t += 1
+    assert alive[0] and not any(alive[4:])
+
+
+def test_carried_frames_neither_confirm_nor_refute_tentative_tracks() -> None:
+    tracker = Tracker(RIG, TrackingConfig(min_hits=3))
+    tracker.update([_walker_obs(0.0)], 0)
+    for k in range(1, 6):  # carried frames only: still one tentative track, never confirmed
+        boxes = tracker.carry(k * 100_000_000)
+        assert len(boxes) == 1
+        persons, live = tracker.update([_walker_obs(k * 0.1)], k * 100_000_000, detected=False)
+        assert live == [] and persons[0].track is None
+    persons, live = tracker.update([_walker_obs(0.6)], 600_000_000)
+    assert live == [] and tracker.carry(700_000_000)  # second detector hit: alive, not yet confirmed
