@@ -122,7 +122,7 @@ def kernel_ms(left: str, right: str, calib: str, config: Config, jsonl: Path, fr
         if dcfg.region == "full":
             out["disparity"] += _time(matcher._matcher.compute, gl, gr)
         else:
-            if dcfg.dense_every and k % dcfg.dense_every == 0:
+            if k % config.output.depth_every == 0:  # the run logs depth to rerun on these frames
                 small = [cv2.resize(g, None, fx=dcfg.dense_scale, fy=dcfg.dense_scale, interpolation=cv2.INTER_AREA) for g in (gl, gr)]
                 out["disparity"] += _time(matcher._small_matcher(dcfg.dense_scale).compute, *small)
             for x1, y1, x2, y2 in boxes.get(k, []):

@@ -26,12 +26,11 @@ class DisparityConfig:
     """`num_disparities = 0` picks the range from the rig and `min_distance_m`.
 
     `region = "boxes"` (the fast default) matches only the people's boxes plus the search margin,
-    and a dense map at `dense_scale` of the resolution every `dense_every` frames for the viewer;
-    `region = "full"` matches every frame whole.
+    and, on the frames whose depth goes to the viewer (`output.depth_every`), a dense map at
+    `dense_scale` of the resolution; `region = "full"` matches every frame whole.
     """
 
     region: str = "boxes"
-    dense_every: int = 5
     dense_scale: float = 0.5
     method: str = "sgbm"  # sgbm | bm
     mode: str = "sgbm"  # for SGBM: sgbm | 3way | hh | hh4
@@ -45,7 +44,6 @@ class DisparityConfig:
 
     def __post_init__(self) -> None:
         _check(self.region in ("boxes", "full"), f"disparity.region: expected boxes or full, got {self.region!r}")
-        _check(self.dense_every >= 0, f"disparity.dense_every: expected >= 0 (0: never), got {self.dense_every}")
         _check(0 < self.dense_scale <= 1, f"disparity.dense_scale: expected a fraction in (0, 1], got {self.dense_scale}")
         _check(self.method in ("sgbm", "bm"), f"disparity.method: expected sgbm or bm, got {self.method!r}")
         _check(

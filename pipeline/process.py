@@ -33,6 +33,7 @@ class Stages:
     tracker: Tracker
     disparity: DisparityConfig = field(default_factory=DisparityConfig)
     detect_every: int = 1
+    dense_every: int = 0  # fast path: a dense map on frames whose index is a multiple (0: never)
 
 
 def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResult]:
@@ -62,7 +63,7 @@ def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResu
             disparity = stages.matcher(left_grey, right_grey)
         else:
             dense = None
-            if dcfg.dense_every and k % dcfg.dense_every == 0:
+            if stages.dense_every and frame.index % stages.dense_every == 0:
                 dense = stages.matcher.dense(left_grey, right_grey, dcfg.dense_scale)
             disparity = stages.matcher.regions(left_grey, right_grey, [d.xyxy_px for d in detections], into=dense)
         t4 = clock()

@@ -242,6 +242,8 @@ def run(spec: RunSpec) -> Summary:
             tracker=Tracker(rig, cfg.tracking),
             disparity=cfg.disparity,
             detect_every=cfg.detector.every,
+            # the viewer shows depth on these frames; nothing else needs a dense map
+            dense_every=cfg.output.depth_every if (spec.rrd or spec.spawn or spec.connect) else 0,
         )
         sinks = _open_sinks(spec, rig, stack)
         if spec.right is None:

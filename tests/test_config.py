@@ -64,7 +64,6 @@ BAD = [
     (PairingConfig, "tolerance_ms", {"tolerance_ms": -1.0}),
     (PairingConfig, "mode", {"mode": "sometimes"}),
     (DisparityConfig, "region", {"region": "everywhere"}),
-    (DisparityConfig, "dense_every", {"dense_every": -1}),
     (DisparityConfig, "dense_scale", {"dense_scale": 0.0}),
     (DetectorConfig, "every", {"every": 0}),
     (PairingConfig, "min_confidence", {"min_confidence": 1.5}),
