@@ -294,7 +294,8 @@ def write_calibration(calibration: AnyCalibration, path: Path) -> None:
             fs.write("image_width", int(calibration.size[0]))
             fs.write("image_height", int(calibration.size[1]))
         for name in ("K1", "D1", "K2", "D2", "R"):
-            fs.write(name, getattr(calibration, name))
+            m = np.asarray(getattr(calibration, name), np.float64)
+            fs.write(name, m.reshape(1, -1) if name.startswith("D") else m)  # D as a 1xN opencv-matrix
         fs.write("T", calibration.T.reshape(3, 1))
         if calibration.size is not None:
             for name, m in zip(("R1", "R2", "P1", "P2", "Q"), rectification(calibration, calibration.size)):
@@ -370,10 +371,10 @@ def write_middlebury(calibration: AnyCalibration, path: Path, ndisp: int | None 
     c = rectified(calibration)
     f, cx, cy = c.focal_px, c.cx_px, c.cy_px
     lines = [
-        f"cam0=[{f:.6g} 0 {cx:.6g}; 0 {f:.6g} {cy:.6g}; 0 0 1]",
-        f"cam1=[{f:.6g} 0 {cx + c.disparity_offset_px:.6g}; 0 {f:.6g} {cy:.6g}; 0 0 1]",
-        f"doffs={c.disparity_offset_px:.6g}",
-        f"baseline={c.baseline_m * 1000.0:.6g}",
+        f"cam0=[{f:.10g} 0 {cx:.10g}; 0 {f:.10g} {cy:.10g}; 0 0 1]",
+        f"cam1=[{f:.10g} 0 {cx + c.disparity_offset_px:.10g}; 0 {f:.10g} {cy:.10g}; 0 0 1]",
+        f"doffs={c.disparity_offset_px:.10g}",
+        f"baseline={c.baseline_m * 1000.0:.10g}",
     ]
     if c.size is not None:
         width = c.size[0]

@@ -40,6 +40,9 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
                    help="auto (default): estimate the right stream's time offset from the content; none: pair by index")
     g.add_argument("--offset-ms", type=float, help="add this to the right stream's timestamps instead of estimating it")
     g.add_argument("--tolerance-ms", type=float, help="max pairing residual (default half a frame period)")
+    g.add_argument("--detect-every", type=int, help="run the detector every N frames; tracks carry the boxes between")
+    g.add_argument("--quality", action="store_true",
+                   help="full-frame disparity and detection on every frame (slower; the default matches only the boxes)")
 
 
 def _add_output_options(p: argparse.ArgumentParser) -> None:
@@ -66,7 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("left", nargs="?", help="left video, image folder or quoted glob")
     run.add_argument("right", nargs="?", help="right video, image folder or quoted glob")
     run.add_argument("--sbs", metavar="VIDEO", help="one side-by-side stereo video instead of LEFT RIGHT")
-    run.add_argument("--calib", required=True, help="calibration: OpenCV YAML/XML, intrinsics.yml,extrinsics.yml, or KITTI .txt")
+    run.add_argument("--calib", required=True,
+                     help="calibration: OpenCV YAML/XML, intrinsics.yml,extrinsics.yml, KITTI .txt, Middlebury calib.txt, "
+                          "or auto:baseline=M,focal=PX (approximate, from feature matches)")
     run.add_argument("--fps", type=float, help="frame rate of image folders without timestamps.txt (or to override a video's)")
     _add_pipeline_options(run)
     _add_output_options(run)
@@ -81,6 +86,16 @@ def build_parser() -> argparse.ArgumentParser:
     sync.add_argument("--min-confidence", type=float, help="refuse below this confidence (default 0.2)")
     sync.add_argument("--json", type=Path, help="also write the figures as JSON")
 
+    bench = sub.add_parser("bench", help="measure the pipeline's speed at 1280x720 and 640x360")
+    bench.add_argument("left", nargs="?", help="left video (default: the bundled sample)")
+    bench.add_argument("right", nargs="?", help="right video")
+    bench.add_argument("--calib", help="calibration of LEFT RIGHT (OpenCV YAML/XML)")
+    bench.add_argument("--sample", type=Path, help="sample folder (default: the bundled recordings/sample)")
+    bench.add_argument("--loops", type=int, default=4, help="play the input forwards and backwards this many times (default 4)")
+    bench.add_argument("--size", action="append", metavar="WxH", help="frame size to test (repeatable; default 1280x720 and 640x360)")
+    bench.add_argument("--json", type=Path, help="write the figures as JSON")
+    _add_pipeline_options(bench)
+
     demo = sub.add_parser("demo", help="run everything on the bundled sample recording")
     demo.add_argument("--out", type=Path, default=Path("stereo-distance-out") / "demo",
                       help="output folder (default ./stereo-distance-out/demo)")
@@ -89,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--max-frames", type=int, help="stop after N pairs")
     demo.add_argument("--spawn", action="store_true", help="also stream to a local rerun viewer")
     demo.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    from pipeline.commands_calib import register  # calibrate, check, cloud, measure, calib-convert
+    COMMANDS.update(register(sub))
     return parser
 
 
@@ -104,12 +122,16 @@ def config_from_args(args: argparse.Namespace) -> Config:
         options["path"] = str(args.boxes)
     if args.min_person_px is not None:
         options["min_height_px"] = args.min_person_px
+    if args.quality:
+        cfg = dataclasses.replace(cfg, disparity=override(cfg.disparity, region="full"),
+                                  detector=dataclasses.replace(cfg.detector, every=1))
+        detector = cfg.detector
     output = cfg.output
     if hasattr(args, "image_every"):
         output = override(output, image_every=args.image_every, depth_every=args.depth_every)
     return dataclasses.replace(
         cfg,
-        detector=dataclasses.replace(detector, name=name, options=options),
+        detector=override(dataclasses.replace(detector, name=name, options=options), every=args.detect_every),
         disparity=override(
             cfg.disparity,
             method=args.disparity,
@@ -260,7 +282,36 @@ def _command_sync(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"run": _command_run, "sync": _command_sync, "demo": _command_demo}
+def _command_bench(args: argparse.Namespace) -> int:
+    import json
+
+    from pipeline import bench
+
+    if args.left or args.right:
+        if not (args.left and args.right and args.calib):
+            raise ConfigError("bench LEFT RIGHT needs both videos and --calib")
+        left, right, calib = args.left, args.right, args.calib
+    else:
+        sample = find_sample(args.sample)
+        left, right, calib = str(sample / "left.mp4"), str(sample / "right.mp4"), str(sample / "calib.yaml")
+    if args.json is not None and not args.json.parent.is_dir():
+        raise ConfigError(f"cannot write {args.json}: folder {args.json.parent} does not exist")
+    sizes = bench.SIZES
+    if args.size:
+        try:
+            sizes = tuple(tuple(int(v) for v in s.lower().split("x")) for s in args.size)  # type: ignore[assignment]
+        except ValueError:
+            raise ConfigError(f"--size: expected WxH such as 1280x720, got {args.size}") from None
+    args.image_every = args.depth_every = None
+    results = bench.bench(left, right, calib, config_from_args(args), loops=args.loops, sizes=sizes)
+    for line in bench.report(results):
+        print(line)
+    if args.json is not None:
+        args.json.write_text(json.dumps(results, indent=2, default=str) + "\n")
+    return 0
+
+
+COMMANDS = {"run": _command_run, "sync": _command_sync, "bench": _command_bench, "demo": _command_demo}
 
 
 def _quiet_decoders(verbose: bool) -> None:

@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import detectors
-from pipeline.calibration import check_size, load_calibration
+from pipeline.autocalib import APPROXIMATE_NOTE, is_auto, rectifier_for
+from pipeline.calibration import load_calibration
 from pipeline.config import Config
 from pipeline.disparity import DisparityMatcher
 from pipeline.errors import OutputError, SourceError
@@ -63,6 +64,7 @@ class Summary:
     ranged: int = 0
     tracks: int = 0
     interrupted: bool = False
+    approximate: bool = False  # the rig came from --calib auto
     wall_s: float = 0.0
     pairing: PairingStats = field(default_factory=PairingStats)
     stage_ms: dict[str, float] = field(default_factory=dict)
@@ -94,6 +96,8 @@ class Summary:
             "ms per frame: " + ", ".join(f"{k} {v / n:.1f}" for k, v in self.stage_ms.items()),
             f"wall time: {self.wall_s:.1f} s ({self.processed / max(self.wall_s, 1e-9):.2f} fps)",
         ]
+        if self.approximate:
+            out.insert(0, APPROXIMATE_NOTE)
         if self.interrupted:
             out.insert(0, f"interrupted: outputs closed with the {self.processed} frames processed so far")
         return out
@@ -213,7 +217,7 @@ def run(spec: RunSpec) -> Summary:
     """Process one recording end to end; returns the summary (also when interrupted)."""
     t_start = time.monotonic()
     cfg = spec.config
-    calibration = load_calibration(spec.calib)
+    calibration = None if is_auto(spec.calib) else load_calibration(spec.calib)
     summary = Summary()
     with contextlib.ExitStack() as stack, _Stop() as stop:
         if spec.right is None:
@@ -230,8 +234,8 @@ def run(spec: RunSpec) -> Summary:
                 )
             size, fps_left, fps_right = left.size, left.fps, right.fps
             sources = [left, right]
-        check_size(calibration, size, spec.left)
-        rectifier = Rectifier(calibration, size)
+        rectifier = rectifier_for(spec.calib, calibration, size, spec.left, spec.right)
+        summary.approximate = getattr(rectifier, "approximate", False)
         rig = rectifier.rig
         detector_options = dict(cfg.detector.options)
         stages = Stages(
