@@ -83,13 +83,14 @@ def prepare(left: str, right: str, calib_path: str, size: tuple[int, int], loops
 
 
 def _time(fn: Any, *args: Any) -> float:
-    t0 = time.perf_counter()
+    """CPU milliseconds of one call, all threads of the process (OpenCV's included)."""
+    t0 = time.process_time()
     fn(*args)
-    return (time.perf_counter() - t0) * 1e3
+    return (time.process_time() - t0) * 1e3
 
 
 def kernel_ms(left: str, right: str, calib: str, config: Config, jsonl: Path, frames: int) -> dict[str, float]:
-    """Per-frame ms of the OpenCV calls the pipeline makes, made bare on the same frames."""
+    """Per-frame CPU ms of the OpenCV calls the pipeline makes, made bare on the same frames."""
     import detectors
     from pipeline.disparity import DisparityMatcher
     from pipeline.rectify import Rectifier
@@ -103,20 +104,21 @@ def kernel_ms(left: str, right: str, calib: str, config: Config, jsonl: Path, fr
     maps = rect._maps
     out = {"decode": 0.0, "remap": 0.0, "grey": 0.0, "detect": 0.0, "disparity": 0.0, "jpeg": 0.0}
     d, dcfg, n = matcher.num_disparities, config.disparity, 0
+    clock = time.process_time
     for k in range(frames):
-        t0 = time.perf_counter()
+        t0 = clock()
         images = [c.read()[1] for c in caps]
-        out["decode"] += (time.perf_counter() - t0) * 1e3
+        out["decode"] += (clock() - t0) * 1e3
         if images[0] is None or images[1] is None:
             break
         n += 1
-        t0 = time.perf_counter()
+        t0 = clock()
         rl = cv2.remap(images[0], *maps[0], cv2.INTER_LINEAR) if maps else images[0]
         rr_ = cv2.remap(images[1], *maps[1], cv2.INTER_LINEAR) if maps else images[1]
-        out["remap"] += (time.perf_counter() - t0) * 1e3
-        t0 = time.perf_counter()
+        out["remap"] += (clock() - t0) * 1e3
+        t0 = clock()
         gl, gr = cv2.cvtColor(rl, cv2.COLOR_BGR2GRAY), cv2.cvtColor(rr_, cv2.COLOR_BGR2GRAY)
-        out["grey"] += (time.perf_counter() - t0) * 1e3
+        out["grey"] += (clock() - t0) * 1e3
         if k % config.detector.every == 0:
             out["detect"] += _time(detector, rl)
         if dcfg.region == "full":
@@ -145,7 +147,9 @@ def bench_one(left: str, right: str, calib: str, config: Config, work: str) -> d
     outdir = Path(work)
     spec = RunSpec(left=left, right=right, calib=calib, config=config, rrd=outdir / "bench.rrd",
                    mcap=outdir / "bench.mcap", jsonl=outdir / "bench.jsonl")
+    cpu0 = time.process_time()
     summary = run(spec)
+    cpu_ms = (time.process_time() - cpu0) * 1e3 / max(1, summary.processed)
     done = list(summary.done_s)
     half = len(done) // 2
     steady_fps = (len(done) - 1 - half) / (done[-1] - done[half]) if len(done) > 4 else float("nan")
@@ -162,9 +166,11 @@ def bench_one(left: str, right: str, calib: str, config: Config, work: str) -> d
     kernels = kernel_ms(left, right, calib, config, outdir / "bench.jsonl", summary.processed)
     figures["kernel_ms"] = kernels
     kernel_total = sum(kernels.values())
-    frame_ms = 1e3 / steady_fps
     figures["kernel_ms_total"] = kernel_total
-    figures["overhead_fraction"] = (frame_ms - kernel_total) / frame_ms
+    # CPU time, not wall time: threads overlap stages, and the machine lends its second core
+    # only in bursts, so only CPU time compares the pipeline's work with the bare kernels'
+    figures["cpu_ms_per_frame"] = cpu_ms
+    figures["overhead_fraction"] = (cpu_ms - kernel_total) / cpu_ms
     return figures
 
 
@@ -187,9 +193,9 @@ def report(results: dict[str, Any]) -> list[str]:
         lines.append(f"{name}: {r['fps_steady']:.1f} fps steady ({r['fps']:.1f} over the whole run of {r['frames']} pairs), "
                      f"peak memory {r['peak_rss_mb']:.0f} MB")
         lines.append("  pipeline ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["stage_ms"].items()))
-        lines.append("  bare kernels ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["kernel_ms"].items())
+        lines.append("  bare kernels, CPU ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["kernel_ms"].items())
                      + f" (total {r['kernel_ms_total']:.1f})")
-        lines.append(f"  frame time {1e3 / r['fps_steady']:.1f} ms; our own code's share beyond the kernels: "
+        lines.append(f"  CPU per frame {r['cpu_ms_per_frame']:.1f} ms, of which beyond the bare kernels (our own code): "
                      f"{100 * r['overhead_fraction']:.1f} %")
     return lines
 
