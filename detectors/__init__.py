@@ -15,7 +15,7 @@ from detectors.base import Detector
 from pipeline.errors import DetectorError
 
 _FACTORIES: dict[str, Callable[..., Detector]] = {}
-_MODULES = ("detectors.hog", "detectors.boxes")
+_MODULES = ("detectors.hog", "detectors.boxes", "detectors.acf", "detectors.onnx")
 
 
 def register(name: str) -> Callable[[Callable[..., Detector]], Callable[..., Detector]]:

@@ -24,7 +24,8 @@ SAMPLE_DIR_NAME = Path("recordings") / "sample"
 def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("pipeline")
     g.add_argument("--config", type=Path, help="TOML file of stage settings (see README); flags override it")
-    g.add_argument("--detector", help="person detector: hog (default) or boxes")
+    g.add_argument("--detector", help="person detector: hog (default), acf, acf-inria, acf-caltech, onnx, or boxes")
+    g.add_argument("--model", type=Path, help="ONNX model file for --detector onnx")
     g.add_argument("--boxes", type=Path, help="JSONL boxes to replay with --detector boxes")
     g.add_argument("--min-person-px", type=float, help="smallest person height (px) the hog detector looks for")
     g.add_argument("--disparity", choices=("sgbm", "bm"), help="matcher (default sgbm)")
@@ -107,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from pipeline.commands_calib import register  # calibrate, check, cloud, measure, calib-convert
     COMMANDS.update(register(sub))
+    from pipeline.commands_detect import register as register_detect  # detect-eval
+    COMMANDS.update(register_detect(sub))
     return parser
 
 
@@ -120,6 +123,10 @@ def config_from_args(args: argparse.Namespace) -> Config:
             raise ConfigError(f"--boxes replays boxes; it cannot be combined with --detector {args.detector}")
         name = "boxes"
         options["path"] = str(args.boxes)
+    if args.model is not None:
+        if name != "onnx":
+            raise ConfigError(f"--model is for --detector onnx, not {name}")
+        options["model"] = str(args.model)
     if args.min_person_px is not None:
         options["min_height_px"] = args.min_person_px
     if args.quality:

@@ -1,4 +1,8 @@
-"""Score a run's JSONL against the bundled sample's ground truth (boxes mapped into the rectified frame)."""
+"""Score a run's JSONL against the bundled sample's ground truth (boxes mapped into the rectified frame).
+
+The truth loading and box overlap are the package's own (`pipeline.evaluate`, which also serves
+`stereo-distance detect-eval`); this module adds the ranging score the sample accuracy tests use.
+"""
 
 from __future__ import annotations
 
@@ -6,40 +10,18 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from pipeline.calibration import load_calibration
-from pipeline.rectify import Rectifier
+from pipeline.evaluate import iou, sample_truth
 
 SAMPLE = Path(__file__).resolve().parents[1] / "recordings" / "sample"
 
-
-def iou(a: list[float], b: list[float]) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
+__all__ = ["SAMPLE", "Score", "iou", "score", "truth_in_rectified_frame"]
 
 
 def truth_in_rectified_frame(sample: Path = SAMPLE) -> dict[int, list[dict]]:
     """frame → truth people, with `bbox_xyxy` mapped from the ideal into the rectified left frame."""
-    lines = [json.loads(line) for line in (sample / "ground_truth.jsonl").read_text().splitlines()]
-    header, frames = lines[0], lines[1:]
-    calib = load_calibration(sample / "calib.yaml")
-    rect = Rectifier(calib, calib.size)
-    H = rect.P1[:, :3] @ rect.R1 @ np.linalg.inv(np.array(header["K_ideal"]))
-    out = {}
-    for f in frames:
-        people = []
-        for p in f["people"]:
-            x1, y1, x2, y2 = p["bbox_xyxy"]
-            corners = cv2.perspectiveTransform(np.array([[[x1, y1], [x2, y1], [x1, y2], [x2, y2]]], np.float64), H)[0]
-            box = [*corners.min(axis=0), *corners.max(axis=0)]
-            people.append({**p, "bbox_xyxy": [float(v) for v in box]})
-        out[f["frame"]] = people
-    return out
+    return sample_truth(sample)
 
 
 @dataclass
@@ -64,6 +46,8 @@ class Score:
 
 
 def score(jsonl: Path, min_height_px: float = 50.0, iou_threshold: float = 0.5, sample: Path = SAMPLE) -> Score:
+    """A run's people against the truth. Unlike detect-eval's VOC matching, a second box on a
+    person already found is not a false person here (the pipeline's promise is about people)."""
     truth = truth_in_rectified_frame(sample)
     records = [json.loads(line) for line in Path(jsonl).read_text().splitlines()]
     total = found = false = 0
