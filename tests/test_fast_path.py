@@ -1,0 +1,88 @@
+"""The fast path must stay fast and as accurate: disparity on a fraction of the pixels only."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.config import Config, DetectorConfig, DisparityConfig
+from pipeline.run import RunSpec, run
+from tests.conftest import REPO
+from tests.sample_eval import SAMPLE, score, truth_in_rectified_frame
+
+BENCH_JSON = REPO / "tests" / "bench_sample.json"
+
+
+def _run(tmp_path: Path, region: str, boxes: Path, name: str, frames: int = 30) -> Path:
+    config = dataclasses.replace(
+        Config(), detector=DetectorConfig("boxes", {"path": str(boxes)}), disparity=DisparityConfig(region=region)
+    )
+    out = tmp_path / f"{name}.jsonl"
+    run(RunSpec(left=str(SAMPLE / "left.mp4"), right=str(SAMPLE / "right.mp4"), calib=str(SAMPLE / "calib.yaml"),
+                config=config, jsonl=out, max_frames=frames))
+    return out
+
+
+@pytest.fixture(scope="module")
+def truth_boxes(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("boxes") / "truth.jsonl"
+    truth = truth_in_rectified_frame()
+    path.write_text("".join(json.dumps({"frame": f, "boxes": [[*p["bbox_xyxy"], 1.0] for p in people if not p["ignore"]]}) + "\n"
+                            for f, people in truth.items()))
+    return path
+
+
+def test_box_disparity_covers_a_fraction_of_the_frame() -> None:
+    from pipeline.calibration import load_calibration
+    from pipeline.process import Stages, process
+    from pipeline.rectify import Rectifier
+    from pipeline.disparity import DisparityMatcher
+    from pipeline.config import RangingConfig, TrackingConfig
+    from pipeline.sources import open_source
+    from pipeline.sync import TimestampPairer
+    from pipeline.tracking import Tracker
+    import detectors
+
+    calib = load_calibration(SAMPLE / "calib.yaml")
+    rect = Rectifier(calib, calib.size)
+    cfg = DisparityConfig()  # the default: boxes
+    truth = truth_in_rectified_frame()
+    boxes = {f: [(p["bbox_xyxy"], 1.0) for p in people] for f, people in truth.items()}
+
+    class Truth:
+        def __call__(self, image: np.ndarray, *, frame_index: int = -1) -> list:
+            from pipeline.types import Detection
+            return [Detection(tuple(b), s) for b, s in boxes.get(frame_index, [])]
+
+    stages = Stages(rect, DisparityMatcher(rect.rig, cfg), Truth(), RangingConfig(), Tracker(rect.rig, TrackingConfig()),
+                    cfg, dense_every=5)
+    with open_source(SAMPLE / "left.mp4") as left, open_source(SAMPLE / "right.mp4") as right:
+        results = list(zip(range(12), process(TimestampPairer(0, 50_000_000)(left, right), stages)))
+    sparse = [r.disparity.coverage for k, r in results if k % 5]
+    dense = [r.disparity.coverage for k, r in results if k % 5 == 0]
+    assert max(sparse) < 0.5 and float(np.mean(sparse)) < 0.35  # a full-frame fall-back would be 1.0
+    assert all(c >= cfg.dense_scale**2 for c in dense)
+    assert detectors  # the registry stays importable alongside
+
+
+def test_fast_path_ranges_as_well_as_the_full_frame(tmp_path: Path, truth_boxes: Path) -> None:
+    fast = score(_run(tmp_path, "boxes", truth_boxes, "fast"))
+    full = score(_run(tmp_path, "full", truth_boxes, "full"))
+    print(f"median error: boxes {100 * fast.median_error:.3f} %, full frame {100 * full.median_error:.3f} %")
+    assert len(fast.distance_errors) == len(full.distance_errors) > 100
+    assert abs(fast.median_error - full.median_error) < 0.005
+
+
+def test_committed_benchmark_figures_are_complete() -> None:
+    """The benchmark JSON committed for the sample: both sizes, every stage, kernels and memory."""
+    figures = json.loads(BENCH_JSON.read_text())
+    for size in ("1280x720", "640x360"):
+        r = figures["sizes"][size]
+        assert r["frames"] > 100 and r["fps_steady"] > 0 and r["peak_rss_mb"] > 0
+        assert {"detect", "disparity", "range", "track", "sink.jsonl", "sink.mcap", "sink.rerun"} <= set(r["stage_ms"])
+        assert {"decode", "remap", "detect", "disparity", "jpeg"} <= set(r["kernel_ms"])
+    assert figures["config"]["disparity"]["region"] == "boxes"
