@@ -1,17 +1,19 @@
 """A recording spec → sources, stages and sinks wired around `process`, and a run summary.
 
-Outputs are opened before the first frame is read, so an unwritable path fails at once. Every
-sink is closed through one ExitStack whatever happens: end of input, an error, Ctrl-C, SIGTERM.
+Outputs are opened before the first frame is read, so an unwritable path fails at once. Reading
+and rectifying run one thread ahead of the stages, writing one thread behind (`pipeline.overlap`).
+Every sink is closed through one ExitStack whatever happens: end of input, an error, Ctrl-C,
+SIGTERM — a stop request is taken between frames, so every sink holds the same frames.
 """
 
 from __future__ import annotations
 
 import contextlib
-from collections import deque
 import logging
 import signal
 import sys
 import time
+from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,12 +24,12 @@ from pipeline.calibration import load_calibration
 from pipeline.config import Config
 from pipeline.disparity import DisparityMatcher
 from pipeline.errors import OutputError, SourceError
+from pipeline.offset import measure_offset
+from pipeline.overlap import SinkWriter, prefetch
 from pipeline.process import Stages, process
 from pipeline.rectify import Rectifier
 from pipeline.sinks.base import Sink
 from pipeline.sources import SideBySideSource, VideoSource, open_source
-from pipeline.offset import measure_offset
-from pipeline.overlap import SinkWriter, prefetch
 from pipeline.sync import PairingStats, TimestampPairer, default_tolerance_ns, pair_by_index, pair_hardware
 from pipeline.tracking import Tracker
 from pipeline.types import FrameResult, StereoFrame
