@@ -30,6 +30,7 @@ import numpy as np
 
 from pipeline.check import MatchOptions, match_features
 from pipeline.errors import CalibrationError, ConfigError
+from pipeline.rectify import remap_pair
 from pipeline.types import StereoFrame, StereoRig
 
 log = logging.getLogger(__name__)
@@ -253,17 +254,7 @@ class AutoRectifier:
         )
 
     def __call__(self, frame: StereoFrame) -> StereoFrame:
-        if frame.rectified:
-            return frame
-        (lx, ly), (rx, ry) = self._maps
-        return StereoFrame(
-            index=frame.index,
-            timestamp_ns=frame.timestamp_ns,
-            left=cv2.remap(frame.left, lx, ly, cv2.INTER_LINEAR),
-            right=cv2.remap(frame.right, rx, ry, cv2.INTER_LINEAR),
-            sync_residual_ns=frame.sync_residual_ns,
-            rectified=True,
-        )
+        return frame if frame.rectified else remap_pair(frame, self._maps)
 
 
 def auto_rectifier(

@@ -48,12 +48,20 @@ class Rectifier:
     def __call__(self, frame: StereoFrame) -> StereoFrame:
         if self._maps is None or frame.rectified:
             return frame
-        (lx, ly), (rx, ry) = self._maps
-        return StereoFrame(
-            index=frame.index,
-            timestamp_ns=frame.timestamp_ns,
-            left=cv2.remap(frame.left, lx, ly, cv2.INTER_LINEAR),
-            right=cv2.remap(frame.right, rx, ry, cv2.INTER_LINEAR),
-            sync_residual_ns=frame.sync_residual_ns,
-            rectified=True,
-        )
+        return remap_pair(frame, self._maps)
+
+
+Maps = tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def remap_pair(frame: StereoFrame, maps: Maps) -> StereoFrame:
+    """Both images of `frame` through their (left, right) fixed-point maps: the rectified pair."""
+    (lx, ly), (rx, ry) = maps
+    return StereoFrame(
+        index=frame.index,
+        timestamp_ns=frame.timestamp_ns,
+        left=cv2.remap(frame.left, lx, ly, cv2.INTER_LINEAR),
+        right=cv2.remap(frame.right, rx, ry, cv2.INTER_LINEAR),
+        sync_residual_ns=frame.sync_residual_ns,
+        rectified=True,
+    )
