@@ -108,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from pipeline.commands_calib import register  # calibrate, check, cloud, measure, calib-convert
     COMMANDS.update(register(sub))
+    from pipeline.commands_batch import register as register_batch  # batch
+    COMMANDS.update(register_batch(sub))
     from pipeline.commands_detect import register as register_detect  # detect-eval
     COMMANDS.update(register_detect(sub))
     return parser
