@@ -20,7 +20,7 @@ from pipeline.config import Config, DetectorConfig
 from pipeline.errors import ConfigError
 from pipeline.run import RunSpec, run
 from pipeline.sources import open_source
-from tests.conftest import REPO
+from tests.conftest import cli
 from tests.sample_eval import SAMPLE, truth_in_rectified_frame
 
 FRAMES = 12
@@ -30,9 +30,7 @@ GOOD = sorted(STARTS)
 SYNC = {"d15": {"offset_ms": "0"}, "d60": {"sync": "none"}}
 
 
-def cli(*args: object, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipeline", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, cwd=REPO)
+
 
 
 def write_video(path: Path, images: list[np.ndarray]) -> None:

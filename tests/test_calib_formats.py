@@ -3,8 +3,7 @@ ROS camera_info pairs and Middlebury calib.txt, and `calib-convert` between them
 
 from __future__ import annotations
 
-import subprocess
-import sys
+import functools
 from pathlib import Path
 
 import cv2
@@ -25,7 +24,10 @@ from pipeline.calibration import (
 )
 from pipeline.errors import CalibrationError
 from pipeline.rectify import Rectifier
-from tests.conftest import REPO, SHARED_DATA
+from tests.conftest import SHARED_DATA, assert_one_line_error
+from tests.conftest import cli as _cli
+
+cli = functools.partial(_cli, timeout=120)
 
 SIZE = (640, 480)
 K1 = np.array([[690.0, 0, 318], [0, 692.0, 243], [0, 0, 1]])
@@ -50,18 +52,10 @@ dymax=0.379
 """
 
 
-def cli(*args: object) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipeline", *map(str, args)], capture_output=True, text=True,
-                          timeout=120, cwd=REPO)
 
 
-def assert_one_line_error(proc: subprocess.CompletedProcess, *fragments: str) -> None:
-    assert proc.returncode == 2, proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1, proc.stderr
-    assert "Traceback" not in proc.stderr and lines[0].startswith("stereo-distance: error: ")
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
+
+
 
 
 def raw() -> Calibration:

@@ -4,8 +4,6 @@ OpenCV's own stereo sample (skipped when Debian's opencv-doc is not installed)."
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -31,7 +29,7 @@ from pipeline.check import MatchOptions, check_alignment
 from pipeline.errors import CalibrationError, ConfigError
 from pipeline.rectify import Rectifier
 from pipeline.types import StereoFrame
-from tests.conftest import REPO
+from tests.conftest import REPO, assert_one_line_error, cli
 
 OPENCV_DATA = Path("/usr/share/doc/opencv-doc/examples/data")
 SAMPLE = REPO / "recordings" / "sample"
@@ -46,18 +44,10 @@ T = np.array([-0.12, 0.0015, -0.001])
 SQUARE_M = 0.03
 
 
-def cli(*args: object, cwd: Path = REPO) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipeline", *map(str, args)], capture_output=True, text=True,
-                          timeout=300, cwd=cwd)
 
 
-def assert_one_line_error(proc: subprocess.CompletedProcess, *fragments: str) -> None:
-    assert proc.returncode == 2, proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1, proc.stderr
-    assert "Traceback" not in proc.stderr and lines[0].startswith("stereo-distance: error: ")
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
+
+
 
 
 # --- rendering a board through a distorted camera -------------------------------------------------

@@ -13,30 +13,19 @@ import time
 from pathlib import Path
 
 import cv2
-import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from pipeline.sinks.names import TOPIC_TRACKS
-from tests.conftest import REPO
+from tests.conftest import REPO, assert_one_line_error, cli
 
 SAMPLE = REPO / "recordings" / "sample"
 
 
-def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "pipeline", *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=REPO
-    )
 
 
-def assert_one_line_error(proc: subprocess.CompletedProcess, *fragments: str) -> None:
-    assert proc.returncode == 2, proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1, proc.stderr
-    assert "Traceback" not in proc.stderr
-    assert lines[0].startswith("stereo-distance: error: ")
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
+
+
 
 
 def cut_video(src: Path, dst: Path, frames: int, size: tuple[int, int] | None = None) -> Path:

@@ -4,8 +4,6 @@ geometry and on the Middlebury pair in ../shared/data (skipped when absent)."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -28,7 +26,7 @@ from pipeline.config import DisparityConfig
 from pipeline.disparity import DisparityMatcher
 from pipeline.errors import ConfigError, SourceError
 from pipeline.types import Disparity, StereoRig
-from tests.conftest import REPO, SHARED_DATA
+from tests.conftest import REPO, SHARED_DATA, assert_one_line_error, cli
 from tests.synthetic import render_scene
 
 MIDDLEBURY = SHARED_DATA / "middlebury2014" / "MIDDLEBURY_2014" / "trainingQ" / "Motorcycle"
@@ -38,18 +36,10 @@ CARDS = [((80, 120, 240, 300), 3.3), ((380, 150, 560, 330), 5.7)]  # disparities
 BACKGROUND_M = 9.0
 
 
-def cli(*args: object) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipeline", *map(str, args)], capture_output=True, text=True,
-                          timeout=300, cwd=REPO)
 
 
-def assert_one_line_error(proc: subprocess.CompletedProcess, *fragments: str) -> None:
-    assert proc.returncode == 2, proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1, proc.stderr
-    assert "Traceback" not in proc.stderr and lines[0].startswith("stereo-distance: error: ")
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
+
+
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
