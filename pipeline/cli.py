@@ -13,7 +13,7 @@ import os
 import sys
 from pathlib import Path
 
-from pipeline.config import Config, PairingConfig, load_config, override
+from pipeline.config import Config, PairingConfig, load_config, override, parse_size
 from pipeline.errors import ConfigError, StereoDistanceError
 
 EXIT_ERROR = 2
@@ -305,12 +305,7 @@ def _command_bench(args: argparse.Namespace) -> int:
         left, right, calib = str(sample / "left.mp4"), str(sample / "right.mp4"), str(sample / "calib.yaml")
     if args.json is not None and not args.json.parent.is_dir():
         raise ConfigError(f"cannot write {args.json}: folder {args.json.parent} does not exist")
-    sizes = bench.SIZES
-    if args.size:
-        try:
-            sizes = tuple(tuple(int(v) for v in s.lower().split("x")) for s in args.size)  # type: ignore[assignment]
-        except ValueError:
-            raise ConfigError(f"--size: expected WxH such as 1280x720, got {args.size}") from None
+    sizes = tuple(parse_size(text, "--size") for text in args.size) if args.size else bench.SIZES
     args.image_every = args.depth_every = None
     results = bench.bench(left, right, calib, config_from_args(args), loops=args.loops, sizes=sizes)
     for line in bench.report(results):

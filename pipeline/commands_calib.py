@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.config import parse_size
 from pipeline.errors import ConfigError, OutputError
 
 log = logging.getLogger(__name__)
@@ -169,18 +170,6 @@ def _pixel(text: str, flag: str) -> tuple[float, float]:
     except ValueError:
         raise ConfigError(f"{flag}: expected X,Y pixel coordinates like 320,240, got {text!r}") from None
     return x, y
-
-
-def _size(text: str | None) -> tuple[int, int] | None:
-    if text is None:
-        return None
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ConfigError(f"--size: expected WxH like 1280x720, got {text!r}") from None
-    if w <= 0 or h <= 0:
-        raise ConfigError(f"--size: expected a positive size, got {text!r}")
-    return w, h
 
 
 def _inputs(args: argparse.Namespace) -> tuple[str, str | None]:
@@ -455,7 +444,7 @@ def command_convert(args: argparse.Namespace) -> int:
     )
 
     calibration = load_calibration(args.input)
-    size = _size(args.size)
+    size = None if args.size is None else parse_size(args.size, "--size")
     if size is not None:
         if calibration.size is not None and tuple(calibration.size) != size:
             raise ConfigError(f"--size {args.size}: {args.input} says {calibration.size[0]}x{calibration.size[1]}")

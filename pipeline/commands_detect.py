@@ -19,6 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from pipeline.config import parse_size
 from pipeline.errors import ConfigError
 
 DATA_SETS = ("sample", "kitti")
@@ -68,16 +69,6 @@ def parse_options(items: list[str]) -> dict[str, Any]:
     return options
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ConfigError(f"--time-at: expected WxH such as 1280x720, got {text!r}") from None
-    if w <= 0 or h <= 0:
-        raise ConfigError(f"--time-at: expected positive sides, got {text!r}")
-    return w, h
-
-
 def kitti_root() -> Path:
     """The shared KITTI copy: ../shared/data next to the repository (or the working folder)."""
     here = Path(__file__).resolve().parents[1]
@@ -122,7 +113,7 @@ def command_detect_eval(args: argparse.Namespace) -> int:
     options = parse_options(args.option)
     if args.model:
         options["model"] = args.model
-    size = _size(args.time_at) if args.time_at else None
+    size = parse_size(args.time_at, "--time-at") if args.time_at else None
     data = {spec: _frames(spec, args) for spec in (args.data or ["sample"])}
     results: list[dict[str, Any]] = []
     for name in args.detector:

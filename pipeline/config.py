@@ -242,6 +242,17 @@ def load_config(path: Path | None) -> Config:
         raise ConfigError(f"{path}: {e}") from None
 
 
+def parse_size(text: str, flag: str) -> tuple[int, int]:
+    """A `WxH` option value (e.g. `1280x720`) as (width, height), both positive."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"{flag}: expected WxH such as 1280x720, got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise ConfigError(f"{flag}: expected a positive width and height, got {text!r}")
+    return w, h
+
+
 def override(config: Any, **changes: Any) -> Any:
     """`dataclasses.replace` that ignores None (an absent CLI flag) and re-validates."""
     changes = {k: v for k, v in changes.items() if v is not None}

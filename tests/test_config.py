@@ -280,3 +280,13 @@ def test_override_keeps_falsy_values() -> None:
 def test_configs_are_frozen() -> None:
     with pytest.raises(dataclasses.FrozenInstanceError):
         TrackingConfig().min_hits = 5  # type: ignore[misc]
+
+
+def test_parse_size_reads_wxh_and_names_the_flag() -> None:
+    from pipeline.config import parse_size
+
+    assert parse_size("1280x720", "--size") == (1280, 720)
+    assert parse_size("640X360", "--size") == (640, 360)
+    for bad in ("big", "1280", "0x720", "12x-4", "axb"):
+        with pytest.raises(ConfigError, match="--time-at"):
+            parse_size(bad, "--time-at")
