@@ -72,12 +72,13 @@ class Summary:
     stage_ms: dict[str, float] = field(default_factory=dict)
     done_s: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # when each result came out
 
-    def add(self, result: FrameResult, sink_ms: dict[str, float]) -> None:
+    def add(self, result: FrameResult) -> None:
+        """Count one processed pair; sink times arrive from the writing thread at the end."""
         self.processed += 1
         self.done_s.append(time.monotonic())
         self.people += len(result.people)
         self.ranged += sum(1 for p in result.people if p.observation.position_m is not None)
-        for name, ms in (result.timings_ms | sink_ms).items():
+        for name, ms in result.timings_ms.items():
             self.stage_ms[name] = self.stage_ms.get(name, 0.0) + ms
 
     def lines(self) -> list[str]:
@@ -274,7 +275,7 @@ def run(spec: RunSpec) -> Summary:
             with stop.frames():
                 for result in results:
                     writer.write(result)
-                    summary.add(result, {})
+                    summary.add(result)
                     track_ids.update(t.track_id for t in result.tracks)
                     progress.update(summary.processed)
                     if stop.requested or (spec.max_frames is not None and summary.processed >= spec.max_frames):
