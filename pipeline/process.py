@@ -79,6 +79,7 @@ def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResu
             disparity=disparity,
             people=tuple(people),
             tracks=tuple(tracks),
+            arrived_s=frame.arrived_s,
             timings_ms={
                 "wait": (t1 - t0) * 1e3,  # for the next pair (read, paired, rectified ahead when prefetched)
                 "rectify": (t2 - t1) * 1e3,  # with the grey conversion; ~0 for the remap when done ahead

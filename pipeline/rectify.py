@@ -64,4 +64,5 @@ def remap_pair(frame: StereoFrame, maps: Maps) -> StereoFrame:
         right=cv2.remap(frame.right, rx, ry, cv2.INTER_LINEAR),
         sync_residual_ns=frame.sync_residual_ns,
         rectified=True,
+        arrived_s=frame.arrived_s,
     )

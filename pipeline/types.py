@@ -97,6 +97,8 @@ class StereoFrame:
     `index` is the left frame's position in the left stream; `timestamp_ns` is the left frame's
     time; `sync_residual_ns` is right − left after the offset.
     `rectified` says whether left/right are already in the rectified geometry.
+    `arrived_s` is when the later of the two images arrived (time.monotonic()), for live input only:
+    the age of a result is measured from it.
     """
 
     index: int
@@ -105,6 +107,7 @@ class StereoFrame:
     right: np.ndarray
     sync_residual_ns: int = 0
     rectified: bool = False
+    arrived_s: float | None = None
 
     @property
     def sync_ms(self) -> float:
@@ -200,6 +203,19 @@ class Person:
     track: Track | None = None
 
 
+@dataclass(frozen=True, slots=True)
+class AlertEvent:
+    """A tracked person came closer than the alert distance (`kind` "enter") or left again ("exit")."""
+
+    kind: str
+    track_id: int
+    distance_m: float
+    threshold_m: float
+    timestamp_ns: int
+    frame_index: int
+    position_m: tuple[float, float, float]
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class FrameResult:
     """Everything the pipeline knows about one pair, as the sinks receive it.
@@ -218,6 +234,8 @@ class FrameResult:
     tracks: tuple[Track, ...]
     timings_ms: dict[str, float] = field(default_factory=dict)
     jpeg: bytes | None = None
+    arrived_s: float | None = None  # live input: when the pair arrived (time.monotonic())
+    events: tuple[AlertEvent, ...] = ()  # proximity alerts raised or cleared on this frame
 
     @property
     def sync_ms(self) -> float:
