@@ -93,17 +93,21 @@ def kernel_ms(left: str, right: str, calib: str, config: Config, jsonl: Path, fr
     """Per-frame CPU ms of the OpenCV calls the pipeline makes, made bare on the same frames."""
     import detectors
     from pipeline.disparity import DisparityMatcher
+    from pipeline.boxflow import BoxFlow
+    from pipeline.process import disparity_hints
     from pipeline.rectify import Rectifier
 
     calibration = load_calibration(calib)
     rect = Rectifier(calibration, calibration.size)  # type: ignore[arg-type]
     matcher = DisparityMatcher(rect.rig, config.disparity)
     detector = detectors.create(config.detector.name, **config.detector.options)
-    boxes = {r["frame"]: [p["bbox_xyxy"] for p in r["people"]] for r in map(json.loads, jsonl.read_text().splitlines())}
+    records = [r for r in map(json.loads, jsonl.read_text().splitlines()) if "event" not in r]
+    people = {r["frame"]: [(tuple(p["bbox_xyxy"]), p["disparity_px"]) for p in r["people"]] for r in records}
     caps = [cv2.VideoCapture(left), cv2.VideoCapture(right)]
     maps = rect._maps
-    out = {"decode": 0.0, "remap": 0.0, "grey": 0.0, "detect": 0.0, "disparity": 0.0, "jpeg": 0.0}
-    d, dcfg, n = matcher.num_disparities, config.disparity, 0
+    out = {"decode": 0.0, "remap": 0.0, "grey": 0.0, "detect": 0.0, "flow": 0.0, "disparity": 0.0, "jpeg": 0.0}
+    flow, previous = BoxFlow(), None
+    dcfg, n = config.disparity, 0
     clock = time.process_time
     for k in range(frames):
         t0 = clock()
@@ -121,20 +125,24 @@ def kernel_ms(left: str, right: str, calib: str, config: Config, jsonl: Path, fr
         out["grey"] += (clock() - t0) * 1e3
         if k % config.detector.every == 0:
             out["detect"] += _time(detector, rl)
+        elif people.get(k - 1):  # the boxes are carried by optical flow, both ways
+            r0, r1, start = flow.points([box for box, _ in people[k - 1]], gl.shape[0])
+            t0 = clock()
+            moved = cv2.calcOpticalFlowPyrLK(previous[r0:r1], gl[r0:r1], start, None, **flow.lk)[0]
+            cv2.calcOpticalFlowPyrLK(gl[r0:r1], previous[r0:r1], moved, None, **flow.lk)
+            out["flow"] += (clock() - t0) * 1e3
+        previous = gl
         if dcfg.region == "full":
             out["disparity"] += _time(matcher._matcher.compute, gl, gr)
         else:
             if k % config.output.depth_every == 0:  # the run logs depth to rerun on these frames
                 small = [cv2.resize(g, None, fx=dcfg.dense_scale, fy=dcfg.dense_scale, interpolation=cv2.INTER_AREA) for g in (gl, gr)]
                 out["disparity"] += _time(matcher._small_matcher(dcfg.dense_scale).compute, *small)
-            for x1, y1, x2, y2 in boxes.get(k, []):
-                pad = matcher.margin_px
-                r0, r1 = max(0, int(y1) - pad), min(gl.shape[0], int(y2) + pad + 1)
-                s0 = max(0, int(x1) - pad - d)
-                e1 = min(gl.shape[1], max(int(x2) + pad + 1, s0 + d + dcfg.block_size + 1))
-                a, b = np.ascontiguousarray(gl[r0:r1, s0:e1]), np.ascontiguousarray(gr[r0:r1, s0:e1])
-                if a.shape[1] > d + dcfg.block_size // 2 and a.shape[0] > 0:
-                    out["disparity"] += _time(matcher._matcher.compute, a, b)
+            frame_boxes = [box for box, _ in people.get(k, [])]
+            for win in matcher.windows(gl.shape, frame_boxes, disparity_hints(frame_boxes, people.get(k - 1, []))):
+                a = np.ascontiguousarray(gl[win.r0 : win.r1, win.s0 : win.e1])
+                b = np.ascontiguousarray(gr[win.r0 : win.r1, win.s0 : win.e1])
+                out["disparity"] += _time(win.compute, a, b)
         if k % config.output.image_every == 0:
             out["jpeg"] += _time(cv2.imencode, ".jpg", rl, [cv2.IMWRITE_JPEG_QUALITY, config.output.jpeg_quality])
     return {k: v / max(1, n) for k, v in out.items()}

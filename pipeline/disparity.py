@@ -30,11 +30,33 @@ def disparity_range(rig: StereoRig, config: DisparityConfig) -> int:
     return int(max(16, min(limit, 16 * math.ceil(needed / 16))))
 
 
-def _to_pixels(raw: np.ndarray) -> np.ndarray:
+_HINT_SEARCH_PX = 32  # the search around a person's last disparity: ±16 px, a multiple of 16
+
+
+def _to_pixels(raw: np.ndarray, min_disparity: int = 0) -> np.ndarray:
     values = raw.astype(np.float32)
     values *= 1.0 / 16.0
-    values[raw < 0] = np.nan  # minDisparity is 0, so every invalid code is negative
+    values[raw < min_disparity * 16] = np.nan  # OpenCV marks invalid pixels with (minDisparity − 1)·16
     return values
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Window:
+    """One matcher call of `DisparityMatcher.regions`: rows r0:r1, searched columns s0:e1, of
+    which c0:c1 (the padded box) are kept; `low` is the smallest disparity searched."""
+
+    matcher: cv2.StereoMatcher
+    low: int
+    r0: int
+    r1: int
+    s0: int
+    e1: int
+    c0: int
+    c1: int
+
+    def compute(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        self.matcher.setMinDisparity(self.low)  # the narrow matcher is shared by every hinted box
+        return self.matcher.compute(left, right)
 
 
 class DisparityMatcher:
@@ -51,25 +73,31 @@ class DisparityMatcher:
         # around a box: the matching block, plus room for SGBM's paths to settle
         self.margin_px = bs + 8
         self._small: tuple[float, cv2.StereoMatcher] | None = None
+        self._matcher = self._create(self.num_disparities)
+        # for people whose disparity is known from the last frame: a narrow window around it
+        self._narrow = self._create(_HINT_SEARCH_PX) if self.num_disparities > _HINT_SEARCH_PX else None
+
+    def _create(self, num_disparities: int) -> cv2.StereoMatcher:
+        config, bs = self.config, self.config.block_size
         if config.method == "bm":
-            self._matcher = cv2.StereoBM_create(numDisparities=self.num_disparities, blockSize=max(5, bs | 1))
-            self._matcher.setUniquenessRatio(config.uniqueness_ratio)
-            self._matcher.setSpeckleWindowSize(config.speckle_window)
-            self._matcher.setSpeckleRange(config.speckle_range * 16)
-            self._matcher.setDisp12MaxDiff(config.disp12_max_diff)
-        else:
-            self._matcher = cv2.StereoSGBM_create(
-                minDisparity=0,
-                numDisparities=self.num_disparities,
-                blockSize=bs,
-                P1=8 * bs * bs,
-                P2=32 * bs * bs,
-                disp12MaxDiff=config.disp12_max_diff,
-                uniquenessRatio=config.uniqueness_ratio,
-                speckleWindowSize=config.speckle_window,
-                speckleRange=config.speckle_range,
-                mode=_SGBM_MODES[config.mode],
-            )
+            matcher = cv2.StereoBM_create(numDisparities=num_disparities, blockSize=max(5, bs | 1))
+            matcher.setUniquenessRatio(config.uniqueness_ratio)
+            matcher.setSpeckleWindowSize(config.speckle_window)
+            matcher.setSpeckleRange(config.speckle_range * 16)
+            matcher.setDisp12MaxDiff(config.disp12_max_diff)
+            return matcher
+        return cv2.StereoSGBM_create(
+            minDisparity=0,
+            numDisparities=num_disparities,
+            blockSize=bs,
+            P1=8 * bs * bs,
+            P2=32 * bs * bs,
+            disp12MaxDiff=config.disp12_max_diff,
+            uniquenessRatio=config.uniqueness_ratio,
+            speckleWindowSize=config.speckle_window,
+            speckleRange=config.speckle_range,
+            mode=_SGBM_MODES[config.mode],
+        )
 
     def __call__(self, left_grey: np.ndarray, right_grey: np.ndarray) -> Disparity:
         return Disparity(_to_pixels(self._matcher.compute(left_grey, right_grey)))
@@ -80,30 +108,48 @@ class DisparityMatcher:
         right_grey: np.ndarray,
         boxes: list[tuple[float, float, float, float]],
         into: Disparity | None = None,
+        hints: list[float | None] | None = None,
     ) -> Disparity:
         """Disparity inside `boxes` only (NaN elsewhere, or `into`'s values): each box, padded by
-        `margin_px`, is matched together with the `num_disparities` columns to its left that its
-        search needs."""
+        `margin_px`, is matched together with the columns to its left that its search needs.
+
+        `hints[i]`, the disparity box i had a frame ago, narrows its search to ±16 px around it:
+        a quarter of the work of a 128-disparity search, and no false matches far from the person.
+        """
         h, w = left_grey.shape
         values = into.values_px if into is not None else np.full((h, w), np.nan, np.float32)
         done = np.zeros((h, w), bool)
-        pad = self.margin_px
-        for x1, y1, x2, y2 in boxes:
+        for win in self.windows((h, w), boxes, hints):
+            rows, search = slice(win.r0, win.r1), slice(win.s0, win.e1)
+            raw = win.compute(np.ascontiguousarray(left_grey[rows, search]), np.ascontiguousarray(right_grey[rows, search]))
+            values[rows, win.c0 : win.c1] = _to_pixels(raw[:, win.c0 - win.s0 : win.c1 - win.s0], win.low)
+            done[rows, search] = True
+        coverage = float(np.count_nonzero(done)) / done.size + (into.coverage if into is not None else 0.0)
+        return Disparity(values, coverage=min(1.0, coverage))
+
+    def windows(
+        self, shape: tuple[int, int], boxes: list[tuple[float, float, float, float]], hints: list[float | None] | None = None
+    ) -> list["Window"]:
+        """The matcher calls `regions` makes: per box, its rows and the columns its search needs."""
+        h, w = shape
+        pad, bs = self.margin_px, self.config.block_size
+        out = []
+        for k, (x1, y1, x2, y2) in enumerate(boxes):
             c0, c1 = max(0, int(x1) - pad), min(w, int(np.ceil(x2)) + pad)
             r0, r1 = max(0, int(y1) - pad), min(h, int(np.ceil(y2)) + pad)
             if c1 <= c0 or r1 <= r0:
                 continue
-            s0 = max(0, c0 - self.num_disparities)  # the search reaches this far left
-            e1 = min(w, max(c1, s0 + self.num_disparities + self.config.block_size + 1))  # OpenCV's minimum width
-            if e1 - s0 <= self.num_disparities + self.config.block_size // 2:
+            hint = hints[k] if hints is not None else None
+            matcher, low, span = self._matcher, 0, self.num_disparities
+            if hint is not None and self._narrow is not None:
+                low = int(min(max(0, round(hint) - _HINT_SEARCH_PX // 2), self.num_disparities - _HINT_SEARCH_PX))
+                matcher, span = self._narrow, _HINT_SEARCH_PX
+            s0 = max(0, c0 - low - span)  # the search reaches this far left
+            e1 = min(w, max(c1, s0 + low + span + bs + 1))  # OpenCV's minimum width
+            if e1 - s0 <= low + span + bs // 2:
                 continue  # an image narrower than the search: nothing can be matched
-            raw = self._matcher.compute(
-                np.ascontiguousarray(left_grey[r0:r1, s0:e1]), np.ascontiguousarray(right_grey[r0:r1, s0:e1])
-            )
-            values[r0:r1, c0:c1] = _to_pixels(raw[:, c0 - s0 : c1 - s0])
-            done[r0:r1, s0:e1] = True
-        coverage = float(np.count_nonzero(done)) / done.size + (into.coverage if into is not None else 0.0)
-        return Disparity(values, coverage=min(1.0, coverage))
+            out.append(Window(matcher, low, r0, r1, s0, e1, c0, c1))
+        return out
 
     def dense(self, left_grey: np.ndarray, right_grey: np.ndarray, scale: float) -> Disparity:
         """A full-frame map at `scale` of the resolution (for viewing), upsampled back to full size."""

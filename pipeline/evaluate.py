@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from pipeline.errors import ConfigError
-from pipeline.types import Detection
+from pipeline.types import Detection, iou  # noqa: F401 - iou is part of this module's API for the tests
 
 Box = Sequence[float]  # (x1, y1, x2, y2) pixels
 IOU_THRESHOLD = 0.5
@@ -54,14 +54,6 @@ class LabelledFrame:
     key: str
     image: np.ndarray
     truth: tuple[TruthBox, ...]
-
-
-def iou(a: Box, b: Box) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
 
 
 def inside_fraction(det: Box, region: Box) -> float:

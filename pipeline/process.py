@@ -14,12 +14,15 @@ from dataclasses import dataclass, field
 import cv2
 
 from detectors.base import Detector
+from pipeline.boxflow import BoxFlow
 from pipeline.config import DisparityConfig, RangingConfig
 from pipeline.disparity import DisparityMatcher
 from pipeline.ranging import locate
 from pipeline.rectify import Rectifier
 from pipeline.tracking import Tracker
-from pipeline.types import FrameResult, StereoFrame
+from pipeline.types import Detection, FrameResult, StereoFrame, iou
+
+Box = tuple[float, float, float, float]
 
 
 @dataclass(slots=True)
@@ -34,6 +37,7 @@ class Stages:
     disparity: DisparityConfig = field(default_factory=DisparityConfig)
     detect_every: int = 1
     dense_every: int = 0  # fast path: a dense map on frames whose index is a multiple (0: never)
+    box_flow: BoxFlow | None = field(default_factory=BoxFlow)  # None: carry boxes by the 3D prediction
 
 
 def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResult]:
@@ -43,6 +47,7 @@ def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResu
     clock = time.perf_counter
     source = iter(frames)
     dcfg = stages.disparity
+    previous_grey, previous = None, []
     for k in itertools.count():
         t0 = clock()
         frame = next(source, None)
@@ -56,8 +61,12 @@ def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResu
         detected = k % stages.detect_every == 0
         if detected:
             detections = stages.detector(rect.left, frame_index=frame.index)
+        elif stages.box_flow is not None and previous_grey is not None:
+            moved = stages.box_flow(previous_grey, left_grey, [o.detection.xyxy_px for o in previous])
+            detections = [Detection(box, o.detection.score) for box, o in zip(moved, previous) if box is not None]
         else:
             detections = stages.tracker.carry(frame.timestamp_ns)
+        previous_grey = left_grey
         t3 = clock()
         if dcfg.region == "full":
             disparity = stages.matcher(left_grey, right_grey)
@@ -65,9 +74,12 @@ def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResu
             dense = None
             if stages.dense_every and frame.index % stages.dense_every == 0:
                 dense = stages.matcher.dense(left_grey, right_grey, dcfg.dense_scale)
-            disparity = stages.matcher.regions(left_grey, right_grey, [d.xyxy_px for d in detections], into=dense)
+            boxes = [d.xyxy_px for d in detections]
+            hints = disparity_hints(boxes, [(o.detection.xyxy_px, o.disparity_px) for o in previous])
+            disparity = stages.matcher.regions(left_grey, right_grey, boxes, into=dense, hints=hints)
         t4 = clock()
         observations = locate(detections, disparity, rig, stages.ranging, left_grey, right_grey)
+        previous = observations  # plausible people: carried to the next frame, their disparity its hint
         t5 = clock()
         people, tracks = stages.tracker.update(observations, frame.timestamp_ns, detected)
         t6 = clock()
@@ -83,9 +95,22 @@ def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResu
             timings_ms={
                 "wait": (t1 - t0) * 1e3,  # for the next pair (read, paired, rectified ahead when prefetched)
                 "rectify": (t2 - t1) * 1e3,  # with the grey conversion; ~0 for the remap when done ahead
-                "detect": (t3 - t2) * 1e3,
+                "detect" if detected else "flow": (t3 - t2) * 1e3,
                 "disparity": (t4 - t3) * 1e3,
                 "range": (t5 - t4) * 1e3,
                 "track": (t6 - t5) * 1e3,
             },
         )
+
+
+def disparity_hints(boxes: list[Box], previous: list[tuple[Box, float | None]]) -> list[float | None]:
+    """Per box, the disparity of the last frame's (box, disparity) it overlaps most (IoU ≥ 0.3)."""
+    hints: list[float | None] = []
+    for box in boxes:
+        best, best_iou = None, 0.3
+        for prev_box, prev_disparity in previous:
+            overlap = iou(box, prev_box)
+            if prev_disparity is not None and overlap >= best_iou:
+                best, best_iou = prev_disparity, overlap
+        hints.append(best)
+    return hints

@@ -76,18 +76,24 @@ def refine_disparity(
         mask = np.abs(d_patch - d0) <= max(1.0, 0.08 * d0)
     if np.count_nonzero(mask) < config.min_valid_pixels:
         return d0
-    h, w = left_grey.shape
+    w = left_grey.shape[1]
     ys, xs = np.nonzero(mask)
-    ys = (ys + rows.start).astype(np.float32)
-    xs = (xs + cols.start).astype(np.float32)
-    left = left_grey[ys.astype(np.intp), xs.astype(np.intp)].astype(np.float32)
-    right_f = right_grey.astype(np.float32) if right_grey.dtype != np.float32 else right_grey
+    left = left_grey[ys + rows.start, xs + cols.start].astype(np.float32)
+    # only the strip of the right image the shifts can reach (plus Sobel's border) is needed
+    c0 = int(np.floor(cols.start - d0 - _REFINE_MAX_SHIFT_PX)) - 2
+    c1 = int(np.ceil(cols.stop - d0 + _REFINE_MAX_SHIFT_PX)) + 2
+    if c0 < 0 or c1 > w:
+        return d0
+    r0, r1 = max(0, rows.start - 1), min(right_grey.shape[0], rows.stop + 1)
+    right_f = right_grey[r0:r1, c0:c1].astype(np.float32)
     grad = cv2.Sobel(right_f, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
+    ys = (ys + rows.start - r0).astype(np.float32)
+    xs = (xs + cols.start - c0).astype(np.float32)
     left_zm = left - left.mean()
     d = d0
     for _ in range(_REFINE_STEPS):
         sx = (xs - d).reshape(1, -1)
-        if sx.min() < 0 or sx.max() > w - 1:
+        if sx.min() < 0 or sx.max() > right_f.shape[1] - 1:
             return d0
         sy = ys.reshape(1, -1)
         r = cv2.remap(right_f, sx, sy, cv2.INTER_LINEAR).ravel()

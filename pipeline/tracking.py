@@ -16,18 +16,10 @@ from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
 from pipeline.config import TrackingConfig
-from pipeline.types import Detection, Observation, Person, StereoRig, Track
+from pipeline.types import Detection, Observation, Person, StereoRig, Track, iou
 
 _NEW_TRACK_SPEED_SIGMA_MPS = 1.5  # walking pace: the prior on a new track's velocity
 _MIN_IOU = 0.3
-
-
-def _iou(a: tuple[float, ...], b: tuple[float, ...]) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
 
 
 class _Tracked:
@@ -156,8 +148,8 @@ class Tracker:
         free = [tr for tr in self._tracks if tr not in assigned.values()]
         for i, obs in enumerate(observations):
             if obs.position_m is None and free:
-                best = max(free, key=lambda tr: _iou(tr.box, obs.detection.xyxy_px))
-                if _iou(best.box, obs.detection.xyxy_px) >= _MIN_IOU:
+                best = max(free, key=lambda tr: iou(tr.box, obs.detection.xyxy_px))
+                if iou(best.box, obs.detection.xyxy_px) >= _MIN_IOU:
                     assigned[i] = best
                     free.remove(best)
         for tr in self._tracks:

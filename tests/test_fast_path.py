@@ -73,7 +73,9 @@ def test_fast_path_ranges_as_well_as_the_full_frame(tmp_path: Path, truth_boxes:
     fast = score(_run(tmp_path, "boxes", truth_boxes, "fast"))
     full = score(_run(tmp_path, "full", truth_boxes, "full"))
     print(f"median error: boxes {100 * fast.median_error:.3f} %, full frame {100 * full.median_error:.3f} %")
-    assert len(fast.distance_errors) == len(full.distance_errors) > 100
+    # the search narrowed around each person's last disparity ranges some that the full search's
+    # uniqueness check gave up on, so the fast path may range more people, never fewer
+    assert len(fast.distance_errors) >= len(full.distance_errors) > 100
     assert abs(fast.median_error - full.median_error) < 0.005
 
 

@@ -1,0 +1,87 @@
+"""Person boxes moved from one rectified grey frame to the next by sparse optical flow.
+
+On the frames the detector skips (`--detect-every N`), each tracked person's box follows the
+image motion of its own upper body: a grid of points over the head and torso (legs swing, so
+they are left out) is tracked with pyramidal Lucas–Kanade forwards and backwards, points whose
+round trip misses by more than a pixel are dropped (occlusion, background, blur), and the box
+moves by the median shift and scales by the median change of the points' spread. A box with too
+few surviving points (under 30 %) is not carried: its track coasts on the Kalman prediction instead.
+
+This follows what the camera sees, unlike a box projected from the 3D track's predicted motion,
+which drifts when people turn or change pace between detections.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+Box = tuple[float, float, float, float]
+
+_GRID = (5, 8)  # columns × rows of points per box
+_X_SPAN = (0.25, 0.75)  # of the box width: the body, not the background beside it
+_Y_SPAN = (0.08, 0.6)  # of the box height: head and torso
+_MIN_SURVIVING = 0.3  # of a box's points; fewer and what was followed is no longer the person
+_MAX_ROUND_TRIP_PX = 1.0
+_MAX_SCALE_STEP = 0.1  # between two frames a person's image grows or shrinks less than this
+
+
+class BoxFlow:
+    """`(prev_grey, grey, boxes) → [box or None]`, one per input box, in order."""
+
+    def __init__(self, window_px: int = 21, levels: int = 3) -> None:
+        self.lk = dict(
+            winSize=(window_px, window_px),
+            maxLevel=levels,
+            criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
+        )
+        gx, gy = np.meshgrid(np.linspace(*_X_SPAN, _GRID[0]), np.linspace(*_Y_SPAN, _GRID[1]))
+        self._unit = np.stack([gx.ravel(), gy.ravel()], axis=1).astype(np.float32)
+
+    def __call__(self, prev_grey: np.ndarray, grey: np.ndarray, boxes: list[Box]) -> list[Box | None]:
+        if not boxes:
+            return []
+        h, w = grey.shape
+        r0, r1, start = self.points(boxes, h)
+        band_prev, band = prev_grey[r0:r1], grey[r0:r1]
+        moved, ok, _ = cv2.calcOpticalFlowPyrLK(band_prev, band, start, None, **self.lk)
+        back, ok_back, _ = cv2.calcOpticalFlowPyrLK(band, band_prev, moved, None, **self.lk)
+        good = (ok.ravel() == 1) & (ok_back.ravel() == 1)
+        good &= np.linalg.norm((back - start).reshape(-1, 2), axis=1) <= _MAX_ROUND_TRIP_PX
+        n = len(self._unit)
+        out: list[Box | None] = []
+        for k, box in enumerate(boxes):
+            sel = good[k * n : (k + 1) * n]
+            if np.count_nonzero(sel) < _MIN_SURVIVING * n:
+                out.append(None)
+                continue
+            p0 = start[k * n : (k + 1) * n, 0][sel]
+            p1 = moved[k * n : (k + 1) * n, 0][sel]
+            spread0 = np.median(np.linalg.norm(p0 - np.median(p0, axis=0), axis=1))
+            spread1 = np.median(np.linalg.norm(p1 - np.median(p1, axis=0), axis=1))
+            scale = float(np.clip(spread1 / max(spread0, 1e-6), 1 - _MAX_SCALE_STEP, 1 + _MAX_SCALE_STEP))
+            x1, y1, x2, y2 = box
+            # scale about the tracked points' centre, which sits on the body, not the box centre
+            ax, ay = np.median(p0, axis=0)
+            cx, cy = np.median(p1, axis=0)
+            ay, cy = ay + r0, cy + r0
+            nx1, nx2 = cx + (x1 - ax) * scale, cx + (x2 - ax) * scale
+            ny1, ny2 = cy + (y1 - ay) * scale, cy + (y2 - ay) * scale
+            if nx2 <= 0 or ny2 <= 0 or nx1 >= w or ny1 >= h:
+                out.append(None)  # left the picture
+                continue
+            out.append((float(nx1), float(ny1), float(nx2), float(ny2)))
+        return out
+
+    def points(self, boxes: list[Box], height: int) -> tuple[int, int, np.ndarray]:
+        """The rows r0:r1 the flow is computed in (the boxes' band, so the pyramids stay small) and
+        every box's grid of points, (N, 1, 2) float32 relative to row r0."""
+        r0 = max(0, int(min(b[1] for b in boxes)) - 32)
+        r1 = min(height, int(np.ceil(max(b[3] for b in boxes))) + 32)
+        start = np.concatenate([self._grid(b) for b in boxes]).reshape(-1, 1, 2)
+        start[..., 1] -= r0
+        return r0, r1, start
+
+    def _grid(self, box: Box) -> np.ndarray:
+        x1, y1, x2, y2 = box
+        return self._unit * np.array([x2 - x1, y2 - y1], np.float32) + np.array([x1, y1], np.float32)
