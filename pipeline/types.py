@@ -130,6 +130,15 @@ class Disparity:
         return float(np.count_nonzero(~np.isnan(self.values_px))) / max(1, self.values_px.size)
 
 
+def iou(a: tuple[float, ...], b: tuple[float, ...]) -> float:
+    """Intersection over union of two (x1, y1, x2, y2) boxes."""
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
 @dataclass(frozen=True, slots=True)
 class Detection:
     """One person box in rectified-left pixels, (x1, y1, x2, y2) with x2 > x1, y2 > y1."""
@@ -214,6 +223,7 @@ class AlertEvent:
     timestamp_ns: int
     frame_index: int
     position_m: tuple[float, float, float]
+    reason: str = ""  # enter: "closer"; exit: "farther" (beyond threshold + hysteresis) or "lost" (track ended)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -236,6 +246,7 @@ class FrameResult:
     jpeg: bytes | None = None
     arrived_s: float | None = None  # live input: when the pair arrived (time.monotonic())
     events: tuple[AlertEvent, ...] = ()  # proximity alerts raised or cleared on this frame
+    age_ms: float | None = None  # live input: how old the pair was when `process` yielded this result
 
     @property
     def sync_ms(self) -> float:
