@@ -29,7 +29,7 @@ _MAX_SCALE_STEP = 0.1  # between two frames a person's image grows or shrinks le
 class BoxFlow:
     """`(prev_grey, grey, boxes) → [box or None]`, one per input box, in order."""
 
-    def __init__(self, window_px: int = 21, levels: int = 3) -> None:
+    def __init__(self, window_px: int = 15, levels: int = 2) -> None:
         self.lk = dict(
             winSize=(window_px, window_px),
             maxLevel=levels,
@@ -43,6 +43,7 @@ class BoxFlow:
             return []
         h, w = grey.shape
         r0, r1, start = self.points(boxes, h)
+        # LK builds both images' pyramids on every call: give it only the boxes' band of rows
         band_prev, band = prev_grey[r0:r1], grey[r0:r1]
         moved, ok, _ = cv2.calcOpticalFlowPyrLK(band_prev, band, start, None, **self.lk)
         back, ok_back, _ = cv2.calcOpticalFlowPyrLK(band, band_prev, moved, None, **self.lk)
@@ -62,9 +63,8 @@ class BoxFlow:
             scale = float(np.clip(spread1 / max(spread0, 1e-6), 1 - _MAX_SCALE_STEP, 1 + _MAX_SCALE_STEP))
             x1, y1, x2, y2 = box
             # scale about the tracked points' centre, which sits on the body, not the box centre
-            ax, ay = np.median(p0, axis=0)
-            cx, cy = np.median(p1, axis=0)
-            ay, cy = ay + r0, cy + r0
+            ax, ay = np.median(p0, axis=0) + (0, r0)
+            cx, cy = np.median(p1, axis=0) + (0, r0)
             nx1, nx2 = cx + (x1 - ax) * scale, cx + (x2 - ax) * scale
             ny1, ny2 = cy + (y1 - ay) * scale, cy + (y2 - ay) * scale
             if nx2 <= 0 or ny2 <= 0 or nx1 >= w or ny1 >= h:
@@ -74,8 +74,8 @@ class BoxFlow:
         return out
 
     def points(self, boxes: list[Box], height: int) -> tuple[int, int, np.ndarray]:
-        """The rows r0:r1 the flow is computed in (the boxes' band, so the pyramids stay small) and
-        every box's grid of points, (N, 1, 2) float32 relative to row r0."""
+        """The rows r0:r1 the flow is computed in (the boxes' band) and every box's grid of
+        points, (N, 1, 2) float32, relative to row r0."""
         r0 = max(0, int(min(b[1] for b in boxes)) - 32)
         r1 = min(height, int(np.ceil(max(b[3] for b in boxes))) + 32)
         start = np.concatenate([self._grid(b) for b in boxes]).reshape(-1, 1, 2)
