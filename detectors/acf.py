@@ -353,13 +353,14 @@ def _splat(a: np.ndarray, b: int, axis: int) -> np.ndarray:
     return np.moveaxis(out, 0, axis)
 
 
-def compute_channels(luv: np.ndarray, model: AcfModel) -> list[np.ndarray]:
+def compute_channels(luv: np.ndarray, model: AcfModel, overwrite: bool = False) -> list[np.ndarray]:
     """chnsCompute on 3xHxW LUV planes (float32, sides multiples of shrink) → the channel planes
-    L, U, V, gradient magnitude, histograms 0..n_orients-1, each (H/shrink)x(W/shrink) float32."""
+    L, U, V, gradient magnitude, histograms 0..n_orients-1, each (H/shrink)x(W/shrink) float32.
+    `overwrite`: smooth `luv` in place (a pyramid's own scratch image; saves a full-size copy)."""
     color = luv
     k = _tri_kernel(model.color_smooth)
     if k is not None:
-        color = np.empty_like(luv)
+        color = luv if overwrite else np.empty_like(luv)
         for c in range(3):
             cv2.sepFilter2D(luv[c], cv2.CV_32F, k, k, dst=color[c], borderType=cv2.BORDER_REFLECT)
     mag, o = gradient_magnitude(color, model)
@@ -518,10 +519,11 @@ def pyramid(
             src = img  # later real scales are resampled from the half-size image, as the toolbox does
         if i in need_real:
             real_images[i] = img
-    if pool is None:
-        data = {i: compute_channels(img, model) for i, img in real_images.items()}
-    else:
-        data = dict(zip(real_images, pool.map(lambda im: compute_channels(im, model), real_images.values())))
+    # each scale's image is resampled scratch, needed only here: smoothed in place and let go as
+    # soon as its channels exist, so the upsampled octave's copies do not all live at once
+    order = list(real_images)
+    channels = lambda i: compute_channels(real_images.pop(i), model, overwrite=True)  # noqa: E731
+    data = dict(zip(order, map(channels, order) if pool is None else pool.map(channels, order)))
 
     py, px = (p // shrink for p in model.pad_px)
     cells = [(int(_mround(size[0] * scales[i] / shrink)), int(_mround(size[1] * scales[i] / shrink))) for i in wanted]
