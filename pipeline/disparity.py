@@ -42,9 +42,10 @@ def _to_pixels(raw: np.ndarray, min_disparity: int = 0) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class Window:
-    """One matcher call of `DisparityMatcher.regions`: rows r0:r1, searched columns s0:e1, of
-    which c0:c1 (the padded box) are kept; `low` is the smallest disparity searched."""
+    """One matcher call of `DisparityMatcher.regions` for box number `box`: rows r0:r1, searched
+    columns s0:e1, of which c0:c1 (the padded box) are kept; `low` is the smallest disparity searched."""
 
+    box: int
     matcher: cv2.StereoMatcher
     low: int
     r0: int
@@ -57,6 +58,18 @@ class Window:
     def compute(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         self.matcher.setMinDisparity(self.low)  # the narrow matcher is shared by every hinted box
         return self.matcher.compute(left, right)
+
+
+def _settled(values: np.ndarray, low: int, span: int) -> bool:
+    """Whether a narrowed search found the person inside its range: the central half of the box
+    has valid pixels (a fifth at least) whose median is not pressed against either end."""
+    h, w = values.shape
+    centre = values[h // 4 : h - h // 4, w // 4 : w - w // 4]
+    valid = centre[~np.isnan(centre)]
+    if valid.size < 0.2 * max(1, centre.size):
+        return False
+    median = float(np.median(valid))
+    return low + 1 <= median <= low + span - 2
 
 
 class DisparityMatcher:
@@ -120,12 +133,22 @@ class DisparityMatcher:
         values = into.values_px if into is not None else np.full((h, w), np.nan, np.float32)
         done = np.zeros((h, w), bool)
         for win in self.windows((h, w), boxes, hints):
-            rows, search = slice(win.r0, win.r1), slice(win.s0, win.e1)
-            raw = win.compute(np.ascontiguousarray(left_grey[rows, search]), np.ascontiguousarray(right_grey[rows, search]))
-            values[rows, win.c0 : win.c1] = _to_pixels(raw[:, win.c0 - win.s0 : win.c1 - win.s0], win.low)
-            done[rows, search] = True
+            box_values = self._match(left_grey, right_grey, win)
+            if win.matcher is self._narrow and not _settled(box_values, win.low, _HINT_SEARCH_PX):
+                # the person is not where the hint said (a new scene, a jump): search the full range
+                win = self.windows((h, w), [boxes[win.box]])[0]
+                box_values = self._match(left_grey, right_grey, win)
+            values[win.r0 : win.r1, win.c0 : win.c1] = box_values
+            done[win.r0 : win.r1, win.s0 : win.e1] = True
         coverage = float(np.count_nonzero(done)) / done.size + (into.coverage if into is not None else 0.0)
         return Disparity(values, coverage=min(1.0, coverage))
+
+    @staticmethod
+    def _match(left_grey: np.ndarray, right_grey: np.ndarray, win: "Window") -> np.ndarray:
+        """Disparity in pixels of the window's padded box, NaN where invalid."""
+        rows, search = slice(win.r0, win.r1), slice(win.s0, win.e1)
+        raw = win.compute(np.ascontiguousarray(left_grey[rows, search]), np.ascontiguousarray(right_grey[rows, search]))
+        return _to_pixels(raw[:, win.c0 - win.s0 : win.c1 - win.s0], win.low)
 
     def windows(
         self, shape: tuple[int, int], boxes: list[tuple[float, float, float, float]], hints: list[float | None] | None = None
@@ -148,7 +171,7 @@ class DisparityMatcher:
             e1 = min(w, max(c1, s0 + low + span + bs + 1))  # OpenCV's minimum width
             if e1 - s0 <= low + span + bs // 2:
                 continue  # an image narrower than the search: nothing can be matched
-            out.append(Window(matcher, low, r0, r1, s0, e1, c0, c1))
+            out.append(Window(k, matcher, low, r0, r1, s0, e1, c0, c1))
         return out
 
     def dense(self, left_grey: np.ndarray, right_grey: np.ndarray, scale: float) -> Disparity:

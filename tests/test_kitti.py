@@ -46,29 +46,39 @@ def pedestrians() -> list[tuple[str, str, tuple[float, ...], int, np.ndarray]]:
     return out
 
 
-def test_non_occluded_pedestrian_distances_within_1_5_percent(tmp_path: Path) -> None:
+def _relative_errors(tmp_path: Path, region: str) -> list[float]:
+    """|d − d_true| / d_true of every non-occluded pedestrian, its labelled box replayed."""
     errors = []
     for split, frame, box, occluded, centre in pedestrians():
         if occluded:
             continue
-        root = tmp_path / frame
+        root = tmp_path / region / frame
         for side in ("left", "right"):
             (root / side).mkdir(parents=True)
             (root / side / f"{frame}.jpg").symlink_to(KITTI / split / side / f"{frame}.jpg")
         boxes = root / "boxes.jsonl"
         boxes.write_text(json.dumps({"frame": 0, "boxes": [[*box, 1.0]]}) + "\n")
         out = root / "out.jsonl"
-        config = dataclasses.replace(Config(), detector=DetectorConfig("boxes", {"path": str(boxes)}))
+        config = dataclasses.replace(Config(), detector=DetectorConfig("boxes", {"path": str(boxes)}),
+                                     disparity=DisparityConfig(region=region))
         run(RunSpec(left=str(root / "left"), right=str(root / "right"),
                     calib=str(KITTI / split / "calib" / f"{frame}.txt"), config=config, fps=10.0, jsonl=out))
         (record,) = [json.loads(line) for line in out.read_text().splitlines()]
         (person,) = record["people"]
         truth = float(np.linalg.norm(centre))
         errors.append(abs(person["distance_m"] - truth) / truth)
+    return errors
+
+
+def test_non_occluded_pedestrian_distances_within_1_5_percent(tmp_path: Path) -> None:
+    errors = _relative_errors(tmp_path, "boxes")  # the default fast path
     assert len(errors) == 7
     print("KITTI relative errors %:", [round(100 * e, 2) for e in errors])
     assert float(np.median(errors)) <= 0.015
     assert max(errors) < 0.05
+    full = _relative_errors(tmp_path, "full")
+    print(f"KITTI median: boxes {100 * float(np.median(errors)):.2f} %, full frame {100 * float(np.median(full)):.2f} %")
+    assert abs(float(np.median(errors)) - float(np.median(full))) < 0.005
 
 
 @pytest.mark.skipif(not KITTI_2015.is_dir(), reason="../shared/data/kitti_stereo2015 not present")
@@ -78,7 +88,9 @@ def test_kitti_disparity_offset_matches_dense_ground_truth() -> None:
     right = cv2.imread(str(next((KITTI_2015 / "image_3").glob("*.png"))), cv2.IMREAD_GRAYSCALE)
     truth = cv2.imread(str(next((KITTI_2015 / "disp_occ_0").glob("*.png"))), cv2.IMREAD_UNCHANGED) / 256.0
     rig = load_calibration(next(KITTI.glob("test/calib/[0-9]*[0-9].txt"))).rig((left.shape[1], left.shape[0]))
-    measured = DisparityMatcher(rig, DisparityConfig())(left, right).values_px
+    # measured with the 5-direction SGBM, as the constant was: raw SGBM_3WAY sits 0.18 px apart
+    # (its own sub-pixel bias, which the ranging's refinement removes)
+    measured = DisparityMatcher(rig, DisparityConfig(mode="sgbm"))(left, right).values_px
     valid = (truth > 0) & ~np.isnan(measured)
     assert valid.mean() > 0.08
     offset = float(np.median(truth[valid] - measured[valid]))

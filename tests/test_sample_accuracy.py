@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import pytest
 
+from pipeline.config import Config, DetectorConfig, DisparityConfig
 from pipeline.run import RunSpec, run
 from tests.sample_eval import SAMPLE, Score, score, truth_in_rectified_frame
 
@@ -21,6 +23,20 @@ def default_run(tmp_path_factory: pytest.TempPathFactory) -> Score:
     print(f"sample: median error {100 * result.median_error:.2f} %, recall {100 * result.recall:.1f} %, "
           f"{result.false_per_frame:.2f} false people per frame over {result.frames} frames")
     return result
+
+
+def test_fast_default_ranges_as_well_as_the_full_frame_path(default_run: Score, tmp_path: Path) -> None:
+    """The default (detector every 5th frame, flow between, disparity in the boxes) against
+    `--quality` (detector every frame, full-frame disparity): within 0.5 percentage points."""
+    out = tmp_path / "quality.jsonl"
+    quality = dataclasses.replace(Config(), detector=DetectorConfig(every=1), disparity=DisparityConfig(region="full"))
+    run(RunSpec(left=str(SAMPLE / "left.mp4"), right=str(SAMPLE / "right.mp4"), calib=str(SAMPLE / "calib.yaml"),
+                config=quality, jsonl=out))
+    full = score(out)
+    print(f"median error: fast {100 * default_run.median_error:.3f} %, quality {100 * full.median_error:.3f} %; "
+          f"recall {100 * default_run.recall:.1f} / {100 * full.recall:.1f} %")
+    assert len(full.distance_errors) > 300
+    assert abs(default_run.median_error - full.median_error) < 0.005
 
 
 def test_median_relative_distance_error_within_2_percent(default_run: Score) -> None:
