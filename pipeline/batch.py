@@ -33,6 +33,7 @@ from typing import Any
 from pipeline.config import Config, DetectorConfig, override
 from pipeline.errors import ConfigError, OutputError, StereoDistanceError
 from pipeline.run import RunSpec, run
+from pipeline.sinks.record import is_frame_record
 
 log = logging.getLogger(__name__)
 
@@ -316,7 +317,10 @@ def min_distance_m(jsonl: Path) -> float | None:
     best = None
     with open(jsonl, encoding="utf-8") as f:
         for line in f:
-            for person in json.loads(line)["people"]:
+            record = json.loads(line)
+            if not is_frame_record(record):  # an alert event line
+                continue
+            for person in record["people"]:
                 d = person["distance_m"]
                 if d is not None and (best is None or d < best):
                     best = d
@@ -349,7 +353,7 @@ def process_recording(item: Recording, out_dir: str | Path, config: Config) -> d
         (folder / DONE).unlink(missing_ok=True)  # from other inputs or settings: no longer true
         spec = RunSpec(left=item.left, right=item.right, calib=item.calib, config=item.config(config), fps=item.fps,
                        rrd=folder / OUTPUTS[0], mcap=folder / OUTPUTS[1], jsonl=folder / OUTPUTS[2],
-                       max_frames=item.max_frames)
+                       max_frames=item.max_frames, alert_lines=False)  # counted in the row, not printed
         summary = run(spec)
         if summary.interrupted:
             return _empty_row(item.name, f"{INTERRUPTED} {summary.processed} frames", time.monotonic() - t0)
@@ -359,7 +363,7 @@ def process_recording(item: Recording, out_dir: str | Path, config: Config) -> d
             "people": summary.people,
             "tracks": summary.tracks,
             "min_distance_m": min_distance_m(folder / OUTPUTS[2]),
-            "alerts": 0,  # no live alerts yet; the column stays so the table's shape does not change
+            "alerts": summary.alerts,
             "offset_ns": summary.pairing.offset_ns,
             "sync": summary.pairing.mode,
             "error": "",

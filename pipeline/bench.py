@@ -123,7 +123,7 @@ def kernel_ms(left: str, right: str, calib: str, config: Config, jsonl: Path, fr
         t0 = clock()
         gl, gr = cv2.cvtColor(rl, cv2.COLOR_BGR2GRAY), cv2.cvtColor(rr_, cv2.COLOR_BGR2GRAY)
         out["grey"] += (clock() - t0) * 1e3
-        if k % config.detector.every == 0:
+        if k % config.detector.cadence == 0:
             out["detect"] += _time(detector, rl)
         elif people.get(k - 1):  # the boxes are carried by optical flow, both ways
             r0, r1, start = flow.points([box for box, _ in people[k - 1]], gl.shape[0])
@@ -155,12 +155,12 @@ def bench_one(left: str, right: str, calib: str, config: Config, work: str) -> d
     outdir = Path(work)
     spec = RunSpec(left=left, right=right, calib=calib, config=config, rrd=outdir / "bench.rrd",
                    mcap=outdir / "bench.mcap", jsonl=outdir / "bench.jsonl")
-    cpu0 = time.process_time()
     summary = run(spec)
-    cpu_ms = (time.process_time() - cpu0) * 1e3 / max(1, summary.processed)
-    done = list(summary.done_s)
+    done, cpu = list(summary.done_s), list(summary.done_cpu_s)
     half = len(done) // 2
     steady_fps = (len(done) - 1 - half) / (done[-1] - done[half]) if len(done) > 4 else float("nan")
+    # the second half only: no imports, model loading or offset estimation, the steady state
+    cpu_ms = (cpu[-1] - cpu[half]) * 1e3 / max(1, len(cpu) - 1 - half) if len(cpu) > 4 else float("nan")
     gaps = np.diff(done[half:]) * 1e3
     figures = {
         "frames": summary.processed,

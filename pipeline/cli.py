@@ -13,7 +13,7 @@ import os
 import sys
 from pathlib import Path
 
-from pipeline.config import Config, PairingConfig, load_config, override, parse_size
+from pipeline.config import AlertConfig, Config, PairingConfig, load_config, override, parse_size
 from pipeline.errors import ConfigError, StereoDistanceError
 
 EXIT_ERROR = 2
@@ -24,12 +24,12 @@ SAMPLE_DIR_NAME = Path("recordings") / "sample"
 def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("pipeline")
     g.add_argument("--config", type=Path, help="TOML file of stage settings (see README); flags override it")
-    g.add_argument("--detector", help="person detector: hog (default), acf, acf-inria, acf-caltech, onnx, or boxes")
+    g.add_argument("--detector", help="person detector: acf (default), acf-inria, acf-caltech, hog, onnx, or boxes")
     g.add_argument("--model", type=Path, help="ONNX model file for --detector onnx")
     g.add_argument("--boxes", type=Path, help="JSONL boxes to replay with --detector boxes")
-    g.add_argument("--min-person-px", type=float, help="smallest person height (px) the hog detector looks for")
+    g.add_argument("--min-person-px", type=float, help="smallest person height (px) the detector looks for")
     g.add_argument("--disparity", choices=("sgbm", "bm"), help="matcher (default sgbm)")
-    g.add_argument("--sgbm-mode", choices=("sgbm", "3way", "hh", "hh4"), help="SGBM variant (default sgbm)")
+    g.add_argument("--sgbm-mode", choices=("sgbm", "3way", "hh", "hh4"), help="SGBM variant (default 3way)")
     g.add_argument("--num-disparities", type=int, help="disparity search range (multiple of 16; default from --min-distance)")
     g.add_argument("--min-distance", type=float, help="nearest distance (m) the disparity range must cover (default 2)")
     g.add_argument("--statistic", choices=("refined", "median", "mean", "percentile", "min", "max"),
@@ -41,9 +41,22 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
                    help="auto (default): estimate the right stream's time offset from the content; none: pair by index")
     g.add_argument("--offset-ms", type=float, help="add this to the right stream's timestamps instead of estimating it")
     g.add_argument("--tolerance-ms", type=float, help="max pairing residual (default half a frame period)")
-    g.add_argument("--detect-every", type=int, help="run the detector every N frames; tracks carry the boxes between")
+    g.add_argument("--detect-every", type=int, help="run the detector every N frames (default 5, boxes replay 1); optical flow carries the boxes between")
     g.add_argument("--quality", action="store_true",
                    help="full-frame disparity and detection on every frame (slower; the default matches only the boxes)")
+
+
+def _add_alert_options(p: argparse.ArgumentParser) -> argparse._ArgumentGroup:
+    g = p.add_argument_group("proximity alerts")
+    g.add_argument("--alert-distance", type=float, metavar="M",
+                   help="alert when a tracked person comes closer than M metres (default: off)")
+    g.add_argument("--alert-hysteresis", type=float, metavar="M",
+                   help="the alert clears beyond the alert distance + M metres (default 0.5)")
+    g.add_argument("--alert-min-age-frames", type=int, metavar="N",
+                   help="a track must have been reported on N frames since its confirmation before it can alert (default 3)")
+    g.add_argument("--alert-min-age-s", type=float, metavar="S",
+                   help="... and exist for S seconds (default 0.5)")
+    return g
 
 
 def _add_output_options(p: argparse.ArgumentParser) -> None:
@@ -51,6 +64,16 @@ def _add_output_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rrd", type=Path, help="write a rerun recording (.rrd)")
     g.add_argument("--spawn", action="store_true", help="stream to a local rerun viewer")
     g.add_argument("--connect", metavar="URL", help="stream to a running rerun viewer (gRPC URL)")
+    g.add_argument("--serve-web", action="store_true",
+                   help="serve rerun's web viewer (--web-port) and the live stream (--grpc-port) for a browser")
+    g.add_argument("--web-port", type=int, default=9090, help="port of the web viewer for --serve-web (default 9090)")
+    g.add_argument("--grpc-port", type=int, default=9877, help="port of the stream for --serve-web (default 9877)")
+    g.add_argument("--viewer-memory", default="25%", metavar="LIMIT",
+                   help="memory limit of the --spawn viewer and of --serve-web's stream buffer, e.g. 25%% or 2GiB "
+                        "(default 25%%); the oldest data goes first")
+    g.add_argument("--split-minutes", type=float, metavar="N",
+                   help="rolling outputs: close --rrd/--mcap/--jsonl and start OUT-0002.EXT, ... every N minutes "
+                        "of stream time (the first part is OUT-0001.EXT)")
     g.add_argument("--mcap", type=Path, help="write an MCAP file (Foxglove schemas)")
     g.add_argument("--jsonl", type=Path, help="write one JSON line per processed pair")
     g.add_argument("--image-every", type=int, help="log the image every N frames (default 1)")
@@ -67,15 +90,19 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="process a stereo recording")
-    run.add_argument("left", nargs="?", help="left video, image folder or quoted glob")
-    run.add_argument("right", nargs="?", help="right video, image folder or quoted glob")
-    run.add_argument("--sbs", metavar="VIDEO", help="one side-by-side stereo video instead of LEFT RIGHT")
+    run.add_argument("left", nargs="?", help="left video, image folder or quoted glob; or a live cam:N or stream URL")
+    run.add_argument("right", nargs="?", help="right video, image folder or quoted glob; or a live cam:N or stream URL")
+    run.add_argument("--sbs", metavar="VIDEO", help="one side-by-side stereo video (or cam:N / URL) instead of LEFT RIGHT")
     run.add_argument("--calib", required=True,
                      help="calibration: OpenCV YAML/XML, intrinsics.yml,extrinsics.yml, KITTI .txt, Middlebury calib.txt, "
                           "or auto:baseline=M,focal=PX (approximate, from feature matches)")
     run.add_argument("--fps", type=float, help="frame rate of image folders without timestamps.txt (or to override a video's)")
     _add_pipeline_options(run)
+    _add_alert_options(run).add_argument(
+        "--on-alert", metavar="CMD", help="run CMD for every alert raised or cleared, the event as JSON on its stdin")
     _add_output_options(run)
+    from pipeline.commands_live import add_live_options  # --realtime, --loop, --duration, --connect-timeout
+    add_live_options(run)
 
     sync = sub.add_parser("sync", help="estimate the time offset between two recordings and print the pairing")
     sync.add_argument("left", help="left video, image folder or quoted glob")
@@ -112,6 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
     COMMANDS.update(register_batch(sub))
     from pipeline.commands_detect import register as register_detect  # detect-eval
     COMMANDS.update(register_detect(sub))
+    from pipeline.commands_live import register as register_live  # record
+    COMMANDS.update(register_live(sub))
     return parser
 
 
@@ -135,6 +164,10 @@ def config_from_args(args: argparse.Namespace) -> Config:
         cfg = dataclasses.replace(cfg, disparity=override(cfg.disparity, region="full"),
                                   detector=dataclasses.replace(cfg.detector, every=1))
         detector = cfg.detector
+    if hasattr(args, "alert_distance"):
+        cfg = dataclasses.replace(cfg, alerts=override(
+            cfg.alerts, distance_m=args.alert_distance, hysteresis_m=args.alert_hysteresis,
+            min_age_frames=args.alert_min_age_frames, min_age_s=args.alert_min_age_s))
     output = cfg.output
     if hasattr(args, "image_every"):
         output = override(output, image_every=args.image_every, depth_every=args.depth_every)
@@ -181,6 +214,7 @@ def find_sample(explicit: Path | None) -> Path:
 
 
 def _command_run(args: argparse.Namespace) -> int:
+    from pipeline.commands_live import live_options
     from pipeline.run import RunSpec, run
 
     if args.sbs:
@@ -204,6 +238,13 @@ def _command_run(args: argparse.Namespace) -> int:
         jsonl=args.jsonl,
         max_frames=args.max_frames,
         progress=sys.stderr.isatty() and not args.no_progress,
+        serve_web=args.serve_web,
+        web_port=args.web_port,
+        grpc_port=args.grpc_port,
+        viewer_memory=args.viewer_memory,
+        split_minutes=args.split_minutes,
+        on_alert=args.on_alert,
+        **live_options(args),
     )
     summary = run(spec)
     for line in summary.lines():
@@ -307,7 +348,9 @@ def _command_bench(args: argparse.Namespace) -> int:
         raise ConfigError(f"cannot write {args.json}: folder {args.json.parent} does not exist")
     sizes = tuple(parse_size(text, "--size") for text in args.size) if args.size else bench.SIZES
     args.image_every = args.depth_every = None
-    results = bench.bench(left, right, calib, config_from_args(args), loops=args.loops, sizes=sizes)
+    # the bench times the pipeline itself (and reads its JSONL back as frame lines only): no alerts
+    config = dataclasses.replace(config_from_args(args), alerts=AlertConfig())
+    results = bench.bench(left, right, calib, config, loops=args.loops, sizes=sizes)
     for line in bench.report(results):
         print(line)
     if args.json is not None:

@@ -17,7 +17,7 @@ EXIT_SOME_FAILED = 1
 
 def register(sub: argparse._SubParsersAction) -> dict[str, Callable[[argparse.Namespace], int]]:
     """Add `batch`'s parser to `sub`; return its function by name."""
-    from pipeline.cli import _add_pipeline_options  # cli is loaded: it is what calls register
+    from pipeline.cli import _add_alert_options, _add_pipeline_options  # cli is loaded: it is what calls register
 
     p = sub.add_parser("batch", help="process a fleet of recordings in parallel (local processes or a Ray cluster)")
     p.add_argument("manifest", type=Path,
@@ -35,6 +35,7 @@ def register(sub: argparse._SubParsersAction) -> dict[str, Callable[[argparse.Na
     p.add_argument("--depth-every", type=int, help="log depth/disparity to rerun every N frames (default 5)")
     p.add_argument("--no-progress", action="store_true", help="no progress line")
     _add_pipeline_options(p)
+    _add_alert_options(p)  # counted in the summary's alerts column
     return {"batch": command_batch}
 
 

@@ -7,6 +7,7 @@ are errors, so a typo never silently falls back to a default. CLI flags override
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -33,7 +34,7 @@ class DisparityConfig:
     region: str = "boxes"
     dense_scale: float = 0.5
     method: str = "sgbm"  # sgbm | bm
-    mode: str = "sgbm"  # for SGBM: sgbm | 3way | hh | hh4
+    mode: str = "3way"  # for SGBM: sgbm | 3way | hh | hh4 (3way: as accurate on people, 1.6x faster)
     block_size: int = 5
     num_disparities: int = 0
     min_distance_m: float = 2.0
@@ -123,16 +124,30 @@ class TrackingConfig:
         _check(self.lateral_sigma_px > 0, f"tracking.lateral_sigma_px: expected > 0, got {self.lateral_sigma_px}")
 
 
+DEFAULT_DETECT_EVERY = 5
+
+
 @dataclass(frozen=True, slots=True)
 class DetectorConfig:
-    """`options` go to the detector's factory (e.g. `min_height_px` for hog, `path` for boxes)."""
+    """`options` go to the detector's factory (e.g. `min_height_px`, `path` for boxes).
 
-    name: str = "hog"
+    The default is ACF every 5th frame, optical flow carrying the boxes in between: on the bundled
+    sample that finds as many people as HOG on every frame (93 %) at a fifth of ACF's cost, and
+    ACF itself is twice as fast as HOG at 720p. `--quality` detects on every frame, and so does
+    the `boxes` replay (its boxes cost nothing and may belong to unrelated frames).
+    """
+
+    name: str = "acf"
     options: dict[str, Any] = field(default_factory=dict)
-    every: int = 1  # run the detector every N frames; the tracker carries the boxes in between
+    every: int = 0  # run the detector every N frames, optical flow carrying the boxes between; 0: auto
 
     def __post_init__(self) -> None:
-        _check(self.every >= 1, f"detector.every: expected >= 1, got {self.every}")
+        _check(self.every >= 0, f"detector.every: expected 0 (auto) or >= 1, got {self.every}")
+
+    @property
+    def cadence(self) -> int:
+        """Frames from one detection to the next: `every`, or for auto 1 for boxes, else 5."""
+        return self.every or (1 if self.name == "boxes" else DEFAULT_DETECT_EVERY)
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,6 +193,39 @@ class OutputConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class AlertConfig:
+    """Proximity alerts on confirmed tracks' smoothed distances (`pipeline.alerts`).
+
+    `distance_m = 0` turns them off: no distance suits every site, so there is no default threshold.
+    An alert is raised when a track comes closer than `distance_m` and cleared when it moves beyond
+    `distance_m + hysteresis_m` (or its track ends). 0.5 m of hysteresis is about four times the
+    smoothed distance's noise at 10 m on a 30 cm baseline, so a person standing at the threshold
+    raises one alert, not one per frame. A track must have been reported (confirmed) on
+    `min_age_frames` frames and exist for `min_age_s` seconds (both) before it may alert: on top
+    of the tracker's own confirmation, half a second is longer than most false detections last,
+    and still a fraction of the time a walker takes to cover a metre.
+    """
+
+    distance_m: float = 0.0
+    hysteresis_m: float = 0.5
+    min_age_frames: int = 3
+    min_age_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        _check(self.distance_m >= 0 and math.isfinite(self.distance_m),
+               f"alerts.distance_m: expected a distance >= 0 (0 = off), got {self.distance_m}")
+        _check(self.hysteresis_m >= 0 and math.isfinite(self.hysteresis_m),
+               f"alerts.hysteresis_m: expected >= 0, got {self.hysteresis_m}")
+        _check(self.min_age_frames >= 1, f"alerts.min_age_frames: expected >= 1, got {self.min_age_frames}")
+        _check(self.min_age_s >= 0 and math.isfinite(self.min_age_s),
+               f"alerts.min_age_s: expected >= 0, got {self.min_age_s}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.distance_m > 0
+
+
+@dataclass(frozen=True, slots=True)
 class Config:
     pairing: PairingConfig = field(default_factory=PairingConfig)
     disparity: DisparityConfig = field(default_factory=DisparityConfig)
@@ -185,6 +233,7 @@ class Config:
     ranging: RangingConfig = field(default_factory=RangingConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    alerts: AlertConfig = field(default_factory=AlertConfig)
 
 
 def _coerce(value: Any, annotation: Any, where: str) -> Any:

@@ -2,6 +2,7 @@
 
 Outputs are opened before the first frame is read, so an unwritable path fails at once. Reading
 and rectifying run one thread ahead of the stages, writing one thread behind (`pipeline.overlap`).
+Live input (`pipeline.live`) is not read ahead: each pair is the newest when the stages ask for it.
 Every sink is closed through one ExitStack whatever happens: end of input, an error, Ctrl-C,
 SIGTERM — a stop request is taken between frames, so every sink holds the same frames.
 """
@@ -9,12 +10,16 @@ SIGTERM — a stop request is taken between frames, so every sink holds the same
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
+import math
 import signal
+import socket
 import sys
 import time
+import uuid
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,12 +28,16 @@ from pipeline.autocalib import APPROXIMATE_NOTE, is_auto, rectifier_for
 from pipeline.calibration import load_calibration
 from pipeline.config import Config
 from pipeline.disparity import DisparityMatcher
-from pipeline.errors import OutputError, SourceError
+from pipeline.alerts import Alerter
+from pipeline.errors import ConfigError, OutputError, SourceError
 from pipeline.offset import measure_offset
 from pipeline.overlap import SinkWriter, prefetch
 from pipeline.process import Stages, process
 from pipeline.rectify import Rectifier
+from pipeline.notify import AlertNotifier, parse_command
 from pipeline.sinks.base import Sink
+from pipeline.sinks.rolling import RollingSink
+from pipeline.live import CameraStats, LiveStereo, is_live
 from pipeline.sources import SideBySideSource, VideoSource, open_source
 from pipeline.sync import PairingStats, TimestampPairer, default_tolerance_ns, pair_by_index, pair_hardware
 from pipeline.tracking import Tracker
@@ -53,6 +62,26 @@ class RunSpec:
     jsonl: Path | None = None
     max_frames: int | None = None
     progress: bool = False
+    serve_web: bool = False  # rerun's web viewer on web_port, the stream on grpc_port
+    web_port: int = 9090
+    grpc_port: int = 9877
+    viewer_memory: str = "25%"  # spawned viewer's limit and the served stream's buffer
+    split_minutes: float | None = None  # rolling .rrd/.mcap/.jsonl: a new part every N minutes of stream time
+    on_alert: str | None = None  # command run per alert event, the event's JSON on its stdin
+    alert_lines: bool = True  # an ALERT/CLEAR line on stderr per event
+    realtime: bool = False  # play recordings at their own speed through the live path
+    loop: bool = False  # with realtime: replay the recording forever
+    duration_s: float | None = None  # stop after this many seconds
+    connect_timeout_s: float = 10.0  # live: how long a source may take to deliver its first frame
+
+    @property
+    def viewers(self) -> bool:
+        return self.spawn or self.connect is not None or self.serve_web
+
+    @property
+    def live(self) -> bool:
+        """Cameras, streams, or recordings played in real time: the newest pair, never a queue."""
+        return self.realtime or is_live(self.left) or (self.right is not None and is_live(self.right))
 
 
 @dataclass(slots=True)
@@ -65,19 +94,28 @@ class Summary:
     people: int = 0
     ranged: int = 0
     tracks: int = 0
+    alerts: int = 0  # alerts raised ("enter" events)
+    alert_distance_m: float | None = None  # None: alerts off
     interrupted: bool = False
     approximate: bool = False  # the rig came from --calib auto
     wall_s: float = 0.0
     pairing: PairingStats = field(default_factory=PairingStats)
     stage_ms: dict[str, float] = field(default_factory=dict)
     done_s: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # when each result came out
+    done_cpu_s: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # process CPU time then
+    ages_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # live: each result's age
+    cameras: list[CameraStats] = field(default_factory=list)  # live: per stream
 
     def add(self, result: FrameResult) -> None:
         """Count one processed pair; sink times arrive from the writing thread at the end."""
         self.processed += 1
         self.done_s.append(time.monotonic())
+        self.done_cpu_s.append(time.process_time())
         self.people += len(result.people)
         self.ranged += sum(1 for p in result.people if p.observation.position_m is not None)
+        self.alerts += sum(1 for e in result.events if e.kind == "enter")
+        if result.age_ms is not None:
+            self.ages_ms.append(result.age_ms)
         for name, ms in result.timings_ms.items():
             self.stage_ms[name] = self.stage_ms.get(name, 0.0) + ms
 
@@ -89,6 +127,7 @@ class Summary:
             "offset": "given",
             "none": "none: paired by index",
             "hardware": "none: one side-by-side sensor",
+            "live": "live: the newest pair, nearest in time",
         }[p.mode]
         out = [
             f"frames read: left {self.frames_left}, right {self.frames_right}; "
@@ -96,13 +135,33 @@ class Summary:
             f"sync: offset {p.offset_ns / 1e6:+.1f} ms ({how}), tolerance {p.tolerance_ns / 1e6:.1f} ms",
             f"pairs processed: {self.processed} (unpaired: left {p.dropped_left}, right {p.dropped_right})",
             f"people: {self.people} detections, {self.ranged} ranged, {self.tracks} tracks",
+            *([f"alerts: {self.alerts} (people closer than {self.alert_distance_m:.2f} m)"]
+              if self.alert_distance_m is not None else []),
             "ms per frame: " + ", ".join(f"{k} {v / n:.1f}" for k, v in self.stage_ms.items()),
             f"wall time: {self.wall_s:.1f} s ({self.processed / max(self.wall_s, 1e-9):.2f} fps)",
         ]
+        out[-1:-1] = self._live_lines()
         if self.approximate:
             out.insert(0, APPROXIMATE_NOTE)
         if self.interrupted:
             out.insert(0, f"interrupted: outputs closed with the {self.processed} frames processed so far")
+        return out
+
+
+    def _live_lines(self) -> list[str]:
+        out = []
+        if self.ages_ms:
+            q = sorted(self.ages_ms)
+            p50, p90, p99 = (q[min(len(q) - 1, int(f * len(q)))] for f in (0.5, 0.9, 0.99))
+            out.append(f"latency (age of a pair when its result came out): p50 {p50:.0f}, p90 {p90:.0f}, "
+                       f"p99 {p99:.0f}, max {q[-1]:.0f} ms")
+        for c in self.cameras:
+            line = f"camera {c.name}: captured {c.captured}, processed {c.processed}, dropped {c.dropped}"
+            if c.gaps_s:
+                line += f"; reconnected {len(c.gaps_s)}x, gaps " + ", ".join(f"{g:.1f} s" for g in c.gaps_s)
+            if c.lost_at_end:
+                line += "; lost at the end"
+            out.append(line)
         return out
 
 
@@ -125,31 +184,50 @@ def _open_sinks(spec: RunSpec, rig: object, stack: contextlib.ExitStack) -> dict
         if path is not None and not Path(path).parent.is_dir():
             raise OutputError(f"cannot write {path}: folder {Path(path).parent} does not exist")
     sinks: dict[str, Sink] = {}
+    split = spec.split_minutes
+    if split is not None and not (math.isfinite(split) and split * 60e9 >= 1):
+        raise ConfigError(f"--split-minutes: expected a positive number of minutes, got {split}")
+    split_ns = None if split is None else int(round(split * 60e9))
+
+    def rolling(path: Path, open_part: Callable[[Path], Sink]) -> Sink:
+        # a day of monitoring becomes many closed files, never one huge open one
+        return open_part(path) if split_ns is None else RollingSink(path, split_ns, open_part)
+
     if spec.jsonl:
         from pipeline.sinks.jsonl import JsonlSink
 
-        sinks["jsonl"] = stack.enter_context(JsonlSink(spec.jsonl))
+        sinks["jsonl"] = stack.enter_context(rolling(spec.jsonl, JsonlSink))
     if spec.mcap:
         from pipeline.sinks.mcap import McapSink
 
-        sinks["mcap"] = stack.enter_context(
-            McapSink(spec.mcap, rig, image_every=out.image_every, jpeg_quality=out.jpeg_quality)
-        )
-    if spec.rrd or spec.spawn or spec.connect:
+        sinks["mcap"] = stack.enter_context(rolling(
+            spec.mcap, lambda path: McapSink(path, rig, image_every=out.image_every, jpeg_quality=out.jpeg_quality)
+        ))
+    if spec.rrd or spec.viewers:
         from pipeline.sinks.rerun import RerunSink
 
-        sinks["rerun"] = stack.enter_context(
-            RerunSink(
-                rig,
-                path=spec.rrd,
-                spawn=spec.spawn,
-                connect_url=spec.connect,
-                recording_name=Path(spec.left).stem,
-                image_every=out.image_every,
-                depth_every=out.depth_every,
-                jpeg_quality=out.jpeg_quality,
-            )
+        alerts = spec.config.alerts
+        options = dict(
+            recording_name=Path(spec.left).stem,
+            image_every=out.image_every,
+            depth_every=out.depth_every,
+            jpeg_quality=out.jpeg_quality,
+            alert_distance_m=alerts.distance_m if alerts.enabled else None,
+            recording_id=str(uuid.uuid4()),  # the parts of a rolling recording open as one
         )
+        viewers = dict(spawn=spec.spawn, connect_url=spec.connect, serve_web=spec.serve_web, web_port=spec.web_port,
+                       grpc_port=spec.grpc_port, memory_limit=spec.viewer_memory)
+        if split_ns is not None and spec.rrd:  # the viewers get one unbroken stream beside the rolling files
+            sinks["rerun"] = stack.enter_context(rolling(spec.rrd, lambda path: RerunSink(rig, path=path, **options)))
+            live = stack.enter_context(RerunSink(rig, **viewers, **options)) if spec.viewers else None
+            if live is not None:
+                sinks["viewer"] = live
+        else:
+            live = sinks["rerun"] = stack.enter_context(RerunSink(rig, path=spec.rrd, **viewers, **options))
+        if live is not None and live.web_url:
+            host = socket.gethostname()
+            print(f"rerun web viewer: {live.web_url}\n  from another machine: {live.web_url.replace('localhost', host)}",
+                  file=sys.stderr, flush=True)
     return sinks
 
 
@@ -220,10 +298,20 @@ def run(spec: RunSpec) -> Summary:
     """Process one recording end to end; returns the summary (also when interrupted)."""
     t_start = time.monotonic()
     cfg = spec.config
+    if spec.on_alert is not None and not cfg.alerts.enabled:
+        raise ConfigError("--on-alert runs a command per alert: it needs --alert-distance (or [alerts] distance_m)")
+    alert_command = None if spec.on_alert is None else parse_command(spec.on_alert)
     calibration = None if is_auto(spec.calib) else load_calibration(spec.calib)
-    summary = Summary()
+    summary = Summary(alert_distance_m=cfg.alerts.distance_m if cfg.alerts.enabled else None)
+    alerter = Alerter(cfg.alerts)
     with contextlib.ExitStack() as stack, _Stop() as stop:
-        if spec.right is None:
+        # closed after the sinks (LIFO): the last events' lines and commands finish before the run returns
+        notifier = stack.enter_context(AlertNotifier(alert_command, lines=spec.alert_lines)) if cfg.alerts.enabled else None
+        deadline = None if spec.duration_s is None else t_start + spec.duration_s
+        if spec.live:
+            live = stack.enter_context(_open_live(spec, calibration is None))
+            size, sources = live.size, []
+        elif spec.right is None:
             sbs = stack.enter_context(SideBySideSource(spec.left, spec.fps))
             size, fps_left, fps_right = sbs.size, sbs.fps, sbs.fps
             sources = [sbs]
@@ -248,12 +336,15 @@ def run(spec: RunSpec) -> Summary:
             ranging=cfg.ranging,
             tracker=Tracker(rig, cfg.tracking),
             disparity=cfg.disparity,
-            detect_every=cfg.detector.every,
+            detect_every=cfg.detector.cadence,
             # the viewer shows depth on these frames; nothing else needs a dense map
-            dense_every=cfg.output.depth_every if (spec.rrd or spec.spawn or spec.connect) else 0,
+            dense_every=cfg.output.depth_every if (spec.rrd or spec.viewers) else 0,
         )
         sinks = _open_sinks(spec, rig, stack)
-        if spec.right is None:
+        if spec.live:
+            summary.pairing = live.stats
+            pairs = live.pairs(lambda: stop.requested or (deadline is not None and time.monotonic() >= deadline))
+        elif spec.right is None:
             summary.pairing = PairingStats(mode="hardware")
             counted = [_Counting(sbs)]
             pairs = pair_hardware(counted[0], summary.pairing)  # type: ignore[arg-type]
@@ -265,7 +356,9 @@ def run(spec: RunSpec) -> Summary:
         track_ids: set[int] = set()
         # reading, pairing and rectifying run one thread ahead; writing runs one thread behind
         ahead_ms: dict[str, float] = {}
-        ahead = prefetch(_timed_rectified(pairs, rectifier, ahead_ms), depth=2)
+        ahead = _timed_rectified(pairs, rectifier, ahead_ms)
+        if not spec.live:  # live: a pair rectified ahead would wait a whole frame, older for it
+            ahead = prefetch(ahead, depth=2)
         results = process(ahead, stages)
         image_sinks = any(name in sinks for name in ("rerun", "mcap"))
         writer = SinkWriter(
@@ -274,11 +367,18 @@ def run(spec: RunSpec) -> Summary:
         try:
             with stop.frames():
                 for result in results:
+                    if result.arrived_s is not None:  # live: the pair's age now that its result is out
+                        result = dataclasses.replace(result, age_ms=(time.monotonic() - result.arrived_s) * 1e3)
+                    result = alerter(result)
+                    if notifier is not None and result.events:
+                        notifier.notify(result.events)
                     writer.write(result)
                     summary.add(result)
                     track_ids.update(t.track_id for t in result.tracks)
                     progress.update(summary.processed)
                     if stop.requested or (spec.max_frames is not None and summary.processed >= spec.max_frames):
+                        break
+                    if deadline is not None and time.monotonic() >= deadline:
                         break
             summary.interrupted = stop.requested
         except KeyboardInterrupt:
@@ -293,12 +393,34 @@ def run(spec: RunSpec) -> Summary:
                     summary.stage_ms[name] = summary.stage_ms.get(name, 0.0) + ms
                 progress.close()
                 summary.tracks = len(track_ids)
-                summary.frames_left = counted[0].count
-                summary.frames_right = counted[-1].count
-                summary.skipped_left = sources[0].skipped
-                summary.skipped_right = sources[-1].skipped
+                if spec.live:
+                    summary.cameras = live.camera_stats(summary.processed)
+                    summary.pairing.dropped_left = summary.cameras[0].dropped
+                    summary.pairing.dropped_right = summary.cameras[-1].dropped
+                    summary.frames_left, summary.frames_right = summary.cameras[0].captured, summary.cameras[-1].captured
+                    summary.skipped_left, summary.skipped_right = summary.cameras[0].skipped, summary.cameras[-1].skipped
+                else:
+                    summary.frames_left = counted[0].count
+                    summary.frames_right = counted[-1].count
+                    summary.skipped_left = sources[0].skipped
+                    summary.skipped_right = sources[-1].skipped
                 summary.wall_s = time.monotonic() - t_start
     return summary
+
+
+def _open_live(spec: RunSpec, auto_calib: bool) -> LiveStereo:
+    """The live sources of `spec`; live pairing takes timestamps as they come (no offset estimate)."""
+    cfg = spec.config.pairing
+    if cfg.mode in ("auto", "none"):
+        raise ConfigError(f"--sync {cfg.mode} is for recordings; live pairs are paired by arrival time "
+                          "(--offset-ms shifts the right stream)")
+    if auto_calib and not spec.realtime:
+        raise ConfigError("--calib auto estimates the rig from a recording: record one first "
+                          "(stereo-distance record) and calibrate, or give --calib auto with --realtime on it")
+    stats = PairingStats(mode="live", offset_ns=int(round(cfg.offset_ms * 1e6)),
+                         tolerance_ns=int(round(cfg.tolerance_ms * 1e6)))
+    return LiveStereo(spec.left, spec.right, realtime=spec.realtime, loop=spec.loop, fps=spec.fps,
+                      connect_timeout_s=spec.connect_timeout_s, stats=stats)
 
 
 def _timed_rectified(pairs: Iterator[StereoFrame], rectifier: Rectifier, ms: dict[str, float]) -> Iterator[StereoFrame]:
@@ -323,7 +445,9 @@ def _pair(spec: RunSpec, stats: PairingStats, sources: list, left: Iterable, rig
     mode = cfg.mode
     if mode == "default":
         both_videos = all(isinstance(s, VideoSource) for s in sources)
-        mode = "auto" if both_videos else "offset"
+        # videos made by `record` carry their arrival times, from one clock: nothing to estimate
+        one_clock = all(getattr(s, "timestamps_file", None) for s in sources)
+        mode = "auto" if both_videos and not one_clock else "offset"
     stats.mode = mode
     if mode == "none":
         return pair_by_index(left, right, stats)

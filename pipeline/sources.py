@@ -10,6 +10,7 @@ import glob
 import logging
 import math
 import os
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import datetime
@@ -29,11 +30,12 @@ _MAX_CONSECUTIVE_BAD_READS = 25  # a video that fails this often in a row has en
 @dataclass(frozen=True, slots=True, eq=False)
 class TimedFrame:
     """One image of one stream: its position in the stream (corrupt frames included), its time
-    (ns), BGR uint8 HxWx3."""
+    (ns), BGR uint8 HxWx3; for live input, when it arrived (`time.monotonic()`)."""
 
     index: int
     timestamp_ns: int
     image: np.ndarray
+    arrived_s: float | None = None
 
 
 class FrameSource:
@@ -60,7 +62,8 @@ class FrameSource:
 
 
 class VideoSource(FrameSource):
-    """A video file in any container OpenCV reads; times from the container's timestamps."""
+    """A video file in any container OpenCV reads; times from a `<stem>.timestamps.txt` beside it
+    (one per frame, as `record` writes) or else from the container's timestamps."""
 
     def __init__(self, path: str | Path, fps: float | None = None) -> None:
         self.name = str(path)
@@ -83,8 +86,27 @@ class VideoSource(FrameSource):
         self._frame_count = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
         self.frame_count = self._frame_count or None
         self.skipped = 0
+        # `record` writes each frame's arrival time beside the video: those times, not the
+        # container's nominal rate, are when the frames were taken
+        sidecar = timestamps_sidecar(path)
+        self.timestamps_file: Path | None = None
+        self._times: list[int] | None = None
+        if fps is None and sidecar.is_file():
+            try:
+                self._times = read_timestamps(sidecar, self._frame_count or None)
+            except SourceError:
+                self._cap.release()
+                raise
+            self.timestamps_file = sidecar
+            if len(self._times) > 1 and self._times[-1] > self._times[0]:
+                self.fps = (len(self._times) - 1) * 1e9 / (self._times[-1] - self._times[0])
 
     def _timestamp_ns(self, index: int, last_ns: int | None) -> int:
+        if self._times:
+            if index < len(self._times):
+                return self._times[index]
+            # more frames than the container counted: continue at the file's mean rate
+            return self._times[-1] + int(round((index - len(self._times) + 1) * 1e9 / (self.fps or 30.0)))
         if not self._fixed_rate:
             msec = self._cap.get(cv2.CAP_PROP_POS_MSEC)
             if math.isfinite(msec) and msec >= 0:
@@ -126,17 +148,44 @@ class VideoSource(FrameSource):
         self._cap.release()
 
 
+_DECIMAL_SECONDS = re.compile(r"(\d+)(?:\.(\d*))?$")
+
+
 def _parse_time(text: str) -> int:
     """A timestamps.txt line: seconds as a number, or a KITTI-raw 'YYYY-MM-DD HH:MM:SS.fffffffff'."""
     text = text.strip()
+    m = _DECIMAL_SECONDS.match(text)
+    if m:  # exact: a float cannot hold epoch seconds to the nanosecond
+        whole, frac = m.group(1), m.group(2) or ""
+        return int(whole) * 1_000_000_000 + int((frac + "000000000")[:9])
     try:
         seconds = float(text)
     except ValueError:
         date, _, frac = text.partition(".")
-        whole = datetime.strptime(date, "%Y-%m-%d %H:%M:%S")
+        whole_date = datetime.strptime(date, "%Y-%m-%d %H:%M:%S")
         ns = int((frac + "000000000")[:9]) if frac else 0
-        return int(whole.timestamp()) * 1_000_000_000 + ns
+        return int(whole_date.timestamp()) * 1_000_000_000 + ns
     return int(round(seconds * 1e9))
+
+
+def read_timestamps(path: Path, count: int | None = None, what: str = "frames") -> list[int]:
+    """A timestamps file, one time per frame and line (see `_parse_time`), as nanoseconds.
+
+    With `count`, it must list at least that many frames (extra lines are ignored).
+    """
+    lines = [line for line in path.read_text().splitlines() if line.strip()]
+    if count is not None and len(lines) < count:
+        raise SourceError(f"{path}: {len(lines)} timestamps for {count} {what}")
+    try:
+        return [_parse_time(line) for line in (lines if count is None else lines[:count])]
+    except ValueError as e:
+        raise SourceError(f"{path}: unreadable timestamp ({e})") from None
+
+
+def timestamps_sidecar(video: str | Path) -> Path:
+    """`DIR/left.avi` → `DIR/left.timestamps.txt`: the frame times `record` writes beside a video."""
+    p = Path(video)
+    return p.with_name(p.stem + ".timestamps.txt")
 
 
 class ImageFolderSource(FrameSource):
@@ -167,13 +216,7 @@ class ImageFolderSource(FrameSource):
     def _timestamps(self, folder: Path, count: int, fps: float | None) -> list[int]:
         stamp_file = folder / "timestamps.txt"
         if fps is None and stamp_file.is_file():
-            lines = [line for line in stamp_file.read_text().splitlines() if line.strip()]
-            if len(lines) < count:
-                raise SourceError(f"{stamp_file}: {len(lines)} timestamps for {count} images")
-            try:
-                return [_parse_time(line) for line in lines[:count]]
-            except ValueError as e:
-                raise SourceError(f"{stamp_file}: unreadable timestamp ({e})") from None
+            return read_timestamps(stamp_file, count, "images")
         if fps is None:
             raise SourceError(f"{folder}: image frames need a timestamps.txt beside them or --fps")
         return [int(round(i * 1e9 / fps)) for i in range(count)]

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.evaluate import iou, sample_truth
+from pipeline.sinks.record import is_frame_record
 
 SAMPLE = Path(__file__).resolve().parents[1] / "recordings" / "sample"
 
@@ -49,7 +50,7 @@ def score(jsonl: Path, min_height_px: float = 50.0, iou_threshold: float = 0.5, 
     """A run's people against the truth. Unlike detect-eval's VOC matching, a second box on a
     person already found is not a false person here (the pipeline's promise is about people)."""
     truth = truth_in_rectified_frame(sample)
-    records = [json.loads(line) for line in Path(jsonl).read_text().splitlines()]
+    records = [r for r in map(json.loads, Path(jsonl).read_text().splitlines()) if is_frame_record(r)]
     total = found = false = 0
     errors = []
     for rec in records:

@@ -12,6 +12,7 @@ import pytest
 
 import pipeline.config as config_module
 from pipeline.config import (
+    AlertConfig,
     Config,
     DetectorConfig,
     DisparityConfig,
@@ -25,7 +26,7 @@ from pipeline.config import (
 )
 from pipeline.errors import ConfigError
 
-STAGES = [DisparityConfig, RangingConfig, TrackingConfig, DetectorConfig, PairingConfig, OutputConfig]
+STAGES = [DisparityConfig, RangingConfig, TrackingConfig, DetectorConfig, PairingConfig, OutputConfig, AlertConfig]
 
 # (stage config, the field its validator checks, bad keyword arguments); one validator may
 # appear with several bad values, and every validator in config.py must appear at least once
@@ -65,7 +66,7 @@ BAD = [
     (PairingConfig, "mode", {"mode": "sometimes"}),
     (DisparityConfig, "region", {"region": "everywhere"}),
     (DisparityConfig, "dense_scale", {"dense_scale": 0.0}),
-    (DetectorConfig, "every", {"every": 0}),
+    (DetectorConfig, "every", {"every": -1}),
     (PairingConfig, "min_confidence", {"min_confidence": 1.5}),
     (PairingConfig, "max_offset_s", {"max_offset_s": 0.0}),
     (PairingConfig, "window_s", {"window_s": -3.0}),
@@ -73,6 +74,11 @@ BAD = [
     (OutputConfig, "depth_every", {"depth_every": 0}),
     (OutputConfig, "jpeg_quality", {"jpeg_quality": 0}),
     (OutputConfig, "jpeg_quality", {"jpeg_quality": 101}),
+    (AlertConfig, "distance_m", {"distance_m": -1.0}),
+    (AlertConfig, "distance_m", {"distance_m": float("inf")}),
+    (AlertConfig, "hysteresis_m", {"hysteresis_m": -0.1}),
+    (AlertConfig, "min_age_frames", {"min_age_frames": 0}),
+    (AlertConfig, "min_age_s", {"min_age_s": -0.5}),
 ]
 
 
@@ -132,7 +138,7 @@ def test_every_validator_has_a_negative_case() -> None:
 @pytest.mark.parametrize("cls, name, bad", BAD, ids=lambda v: v.__name__ if isinstance(v, type) else None)
 def test_validator_applies_when_loading(tmp_path: Path, cls: type, name: str, bad: dict) -> None:
     table = {DisparityConfig: "disparity", RangingConfig: "ranging", TrackingConfig: "tracking",
-             PairingConfig: "pairing", OutputConfig: "output", DetectorConfig: "detector"}[cls]
+             PairingConfig: "pairing", OutputConfig: "output", DetectorConfig: "detector", AlertConfig: "alerts"}[cls]
     lines = [f"[{table}]"] + [f"{key} = {toml_value(value)}" for key, value in bad.items()]
     path = write(tmp_path, "\n".join(lines) + "\n")
     with pytest.raises(ConfigError) as e:

@@ -1,4 +1,8 @@
-"""FrameResults → JSON Lines, one line per processed pair, flushed as it goes."""
+"""FrameResults → JSON Lines, one line per processed pair, flushed as it goes.
+
+A pair with alert events is followed by one `{"event": "alert", ...}` line per event
+(`record.event_record`); readers that want frames skip lines with an "event" key.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,7 @@ import json
 from pathlib import Path
 
 from pipeline.errors import OutputError
-from pipeline.sinks.record import frame_record
+from pipeline.sinks.record import event_record, frame_record
 from pipeline.types import FrameResult
 
 
@@ -24,7 +28,11 @@ class JsonlSink:
         return self
 
     def write(self, result: FrameResult) -> None:
-        self._file.write(json.dumps(frame_record(result), separators=(",", ":")) + "\n")
+        record = frame_record(result)
+        record["age_ms"] = None if result.age_ms is None else round(result.age_ms, 1)  # live input only
+        self._file.write(json.dumps(record, separators=(",", ":")) + "\n")
+        for event in result.events:
+            self._file.write(json.dumps(event_record(event), separators=(",", ":")) + "\n")
         self._file.flush()
 
     def __exit__(self, *exc: object) -> None:

@@ -1,4 +1,5 @@
-"""FrameResult → an MCAP file Foxglove opens: JPEG image, calibration, 2D boxes, 3D people, records.
+"""FrameResult → an MCAP file Foxglove opens: JPEG image, calibration, 2D boxes, 3D people, records,
+and proximity alerts (a `foxglove.Log` entry for Foxglove's Log panel plus the JSON event record).
 
 Every channel is JSON with a JSON schema named after the Foxglove message it follows, so Foxglove's
 Image, 3D and Raw Messages panels recognise it. Chunks are zstd-compressed (the `mcap` package
@@ -25,14 +26,16 @@ from mcap.writer import CompressionType, Writer
 from pipeline.errors import ConfigError, OutputError
 from pipeline.sinks.colors import track_color
 from pipeline.sinks.names import (
+    TOPIC_ALERT_EVENTS,
+    TOPIC_ALERT_LOG,
     TOPIC_ANNOTATIONS,
     TOPIC_CALIBRATION,
     TOPIC_IMAGE,
     TOPIC_SCENE,
     TOPIC_TRACKS,
 )
-from pipeline.sinks.record import frame_record
-from pipeline.types import FrameResult, Person, StereoRig, Track
+from pipeline.sinks.record import event_record, event_text, frame_record
+from pipeline.types import AlertEvent, FrameResult, Person, StereoRig, Track
 
 FRAME_ID = "camera_left"
 PERSON_SIZE_M = (0.6, 1.7, 0.4)  # width (x), height (y, down), depth (z) of the 3D person box
@@ -245,6 +248,34 @@ FRAME_RECORD_SCHEMA = _message(
     },
 )
 
+LOG_SCHEMA = _message(
+    "foxglove.Log",
+    {
+        "timestamp": _TIME,
+        # 0 UNKNOWN, 1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL
+        "level": {"type": "integer", "enum": [0, 1, 2, 3, 4, 5]},
+        "message": {"type": "string"},
+        "name": {"type": "string"},
+        "file": {"type": "string"},
+        "line": {"type": "integer", "minimum": 0},
+    },
+)
+LOG_INFO, LOG_WARNING = 2, 3
+ALERT_EVENT_SCHEMA = _message(
+    "stereo_distance.AlertEvent",
+    {
+        "event": {"type": "string", "enum": ["alert"]},
+        "kind": {"type": "string", "enum": ["enter", "exit"]},
+        "reason": {"type": "string", "enum": ["closer", "farther", "lost"]},
+        "frame": {"type": "integer"},
+        "t_ns": {"type": "integer"},
+        "track_id": {"type": "integer"},
+        "distance_m": _NUMBER,
+        "threshold_m": _NUMBER,
+        "xyz_m": _numbers(3),
+    },
+)
+
 # topic → schema, in registration order
 CHANNELS: dict[str, dict[str, Any]] = {
     TOPIC_IMAGE: COMPRESSED_IMAGE_SCHEMA,
@@ -252,6 +283,8 @@ CHANNELS: dict[str, dict[str, Any]] = {
     TOPIC_ANNOTATIONS: IMAGE_ANNOTATIONS_SCHEMA,
     TOPIC_SCENE: SCENE_UPDATE_SCHEMA,
     TOPIC_TRACKS: FRAME_RECORD_SCHEMA,
+    TOPIC_ALERT_LOG: LOG_SCHEMA,
+    TOPIC_ALERT_EVENTS: ALERT_EVENT_SCHEMA,
 }
 
 
@@ -387,6 +420,18 @@ def tracks_message(result: FrameResult) -> dict[str, Any]:
     return {**frame_record(result), "tracks": [track_record(t) for t in result.tracks]}
 
 
+def alert_log_message(event: AlertEvent) -> dict[str, Any]:
+    """`foxglove.Log`: WARNING when an alert is raised, INFO when it clears; the text is the stderr line's."""
+    return {
+        "timestamp": stamp(event.timestamp_ns),
+        "level": LOG_WARNING if event.kind == "enter" else LOG_INFO,
+        "message": event_text(event),
+        "name": "stereo-distance/alerts",
+        "file": "",
+        "line": 0,
+    }
+
+
 def image_message(result: FrameResult, jpeg_quality: int) -> dict[str, Any]:
     """`foxglove.CompressedImage` of the rectified left image (BGR uint8) as base64 JPEG (the
     run's shared `result.jpeg` when there is one)."""
@@ -435,8 +480,9 @@ class McapSink:
     processed (an existing file is truncated at that moment). A stream is never closed by the sink;
     it must support `write` and `tell` (an `io.BytesIO` or a file opened `"wb"`).
 
-    Per `write`: the scene, the tracks record and — for frames with `index % image_every == 0` —
-    the JPEG image with its annotations and the calibration (so a player seeking anywhere has one).
+    Per `write`: the scene, the tracks record, one log entry and one event record per alert event,
+    and — for frames with `index % image_every == 0` — the JPEG image with its annotations and the
+    calibration (so a player seeking anywhere has one).
     The calibration is also written with the very first frame, whatever its index.
     `__exit__` (and `close`) finishes the file — summary, indexes — even after an exception, and is
     idempotent.
@@ -541,6 +587,9 @@ class McapSink:
             messages.append((TOPIC_ANNOTATIONS, annotations_message(result)))
         messages.append((TOPIC_SCENE, scene_message(result)))
         messages.append((TOPIC_TRACKS, tracks_message(result)))
+        for event in result.events:
+            messages.append((TOPIC_ALERT_LOG, alert_log_message(event)))
+            messages.append((TOPIC_ALERT_EVENTS, event_record(event)))
         try:
             for topic, message in messages:
                 writer.add_message(

@@ -16,6 +16,11 @@ ENTITY_PEOPLE_3D = "world/people"
 ENTITY_DISTANCE = "distance"  # distance/track_<id>/{raw,smoothed}
 ENTITY_SYNC = "sync/residual_ms"
 ENTITY_TIMING = "timing"  # timing/<stage> milliseconds
+ENTITY_LATENCY = "latency/age_ms"  # live input: age of the pair when its result was emitted
+ENTITY_ALERTS = "alerts"  # TextLog: one entry per alert raised or cleared
+ENTITY_ALERT_BOXES = "world/camera/image/alerts"  # the boxes of the people in alert, highlighted
+ENTITY_ALERT_POINTS = "world/alerts"  # their 3D points, highlighted
+ENTITY_ALERT_THRESHOLD = "distance/alert_threshold"  # the alert distance, a line in the distance plot
 
 # MCAP topics (Foxglove schemas, JSON encoding)
 TOPIC_IMAGE = "/camera/left/image"
@@ -23,3 +28,5 @@ TOPIC_CALIBRATION = "/camera/left/calibration"
 TOPIC_ANNOTATIONS = "/camera/left/annotations"
 TOPIC_SCENE = "/scene/people"
 TOPIC_TRACKS = "/tracks"
+TOPIC_ALERT_LOG = "/alerts"  # foxglove.Log, so Foxglove's Log panel lists them
+TOPIC_ALERT_EVENTS = "/alerts/events"  # the JSONL event record

@@ -1,4 +1,5 @@
-"""FrameResult → the plain JSON record shared by the JSONL file and the MCAP tracks channel.
+"""FrameResult → the plain JSON record shared by the JSONL file and the MCAP tracks channel; an
+AlertEvent → its record and one-line text, shared by the JSONL, MCAP, rerun and the alert notifier.
 
 The field names are a public format (other tools read them): keep them stable.
 """
@@ -7,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pipeline.types import FrameResult, Person
+from pipeline.types import AlertEvent, FrameResult, Person
 
 
 def _rounded(values: tuple[float, ...] | None, digits: int) -> list[float] | None:
@@ -41,3 +42,39 @@ def frame_record(result: FrameResult) -> dict[str, Any]:
         "sync_ms": round(result.sync_ms, 3),
         "people": [person_record(p) for p in result.people],
     }
+
+
+EVENT_ALERT = "alert"  # the "event" key of an alert record; frame records have no "event" key
+
+
+def event_record(event: AlertEvent) -> dict[str, Any]:
+    """`{"event": "alert", "kind": "enter"|"exit", "reason", "frame", "t_ns", "track_id", "distance_m",
+    "threshold_m", "xyz_m"}`: a JSONL line of its own, told apart from frame lines by its "event" key."""
+    return {
+        "event": EVENT_ALERT,
+        "kind": event.kind,
+        "reason": event.reason,
+        "frame": event.frame_index,
+        "t_ns": event.timestamp_ns,
+        "track_id": event.track_id,
+        "distance_m": round(float(event.distance_m), 4),
+        "threshold_m": round(float(event.threshold_m), 4),
+        "xyz_m": _rounded(event.position_m, 4),
+    }
+
+
+def event_text(event: AlertEvent) -> str:
+    """`ALERT person 3 at 2.41 m (closer than 3.00 m), frame 120` or the matching `CLEAR …` line."""
+    where = f"{event.distance_m:.2f} m"
+    if event.kind == "enter":
+        text = f"ALERT person {event.track_id} at {where} (closer than {event.threshold_m:.2f} m)"
+    elif event.reason == "lost":
+        text = f"CLEAR person {event.track_id} lost at {where} (track ended)"
+    else:
+        text = f"CLEAR person {event.track_id} at {where} (alert distance {event.threshold_m:.2f} m)"
+    return f"{text}, frame {event.frame_index}"
+
+
+def is_frame_record(record: Any) -> bool:
+    """True for a JSONL frame line, False for an event line (readers of the JSONL skip those)."""
+    return isinstance(record, dict) and "event" not in record

@@ -16,14 +16,20 @@ What is logged (entity paths in `pipeline.sinks.names`):
   confirmed tracks, per-track distance series (raw observation and smoothed track), the sync
   residual and per-stage timings;
 * every `depth_every` frames: metric depth from the disparity (uint16 millimetres, lossless, at
-  half resolution) under its own pinhole, and a colour-mapped JPEG of the disparity for 2D viewing.
+  half resolution) under its own pinhole, and a colour-mapped JPEG of the disparity for 2D viewing;
+* with `alert_distance_m`: the threshold as a line in the distance plot, the boxes and 3D points of
+  the people in alert highlighted, and a `TextLog` entry at `alerts` per alert raised (WARN) or
+  cleared (INFO).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import re
+import socket
 from pathlib import Path
+from urllib.parse import quote
 
 import cv2
 import numpy as np
@@ -33,6 +39,10 @@ import rerun.blueprint as rrb
 from pipeline.errors import ConfigError, OutputError
 from pipeline.sinks.colors import track_color
 from pipeline.sinks.names import (
+    ENTITY_ALERT_BOXES,
+    ENTITY_ALERT_POINTS,
+    ENTITY_ALERT_THRESHOLD,
+    ENTITY_ALERTS,
     ENTITY_BOX_LABELS,
     ENTITY_BOXES,
     ENTITY_CAMERA,
@@ -41,11 +51,13 @@ from pipeline.sinks.names import (
     ENTITY_DISPARITY,
     ENTITY_DISTANCE,
     ENTITY_IMAGE,
+    ENTITY_LATENCY,
     ENTITY_PEOPLE_3D,
     ENTITY_SYNC,
     ENTITY_TIMING,
     ENTITY_WORLD,
 )
+from pipeline.sinks.record import event_text
 from pipeline.types import FrameResult, Person, StereoRig, Track
 
 log = logging.getLogger(__name__)
@@ -53,6 +65,13 @@ log = logging.getLogger(__name__)
 TIMELINE_FRAME = "frame"
 TIMELINE_VIDEO = "video_time"
 SPAWN_PORT = 9876
+SERVE_GRPC_PORT = 9877  # --serve-web's stream: not 9876, so it can sit beside a spawned viewer
+WEB_PORT = 9090  # rerun's own default for the web viewer
+MEMORY_LIMIT = "25%"
+_MEMORY = re.compile(r"\d+(\.\d+)?\s*(%|B|[KMGT]i?B)", re.IGNORECASE)  # what rerun's limits accept
+ALERT_RGB = (230, 25, 25)
+ALERT_BOX_RADIUS_PX = 4.0
+ALERT_RADIUS_M = 0.35
 DEPTH_MM_PER_M = 1000.0
 DEPTH_MAX_MM = 65535  # uint16; farther depths are logged as 0 (no data), like invalid disparity
 PERSON_RADIUS_M = 0.2
@@ -111,8 +130,15 @@ class RerunSink:
 
     Outputs (any combination, at least one): `path` saves an .rrd file, `spawn` starts a local
     viewer on port 9876, `connect_url` streams to a running viewer over gRPC
-    (`rerun+http://HOST:9876/proxy`). The file and the viewer connections are opened on
-    construction, so an unwritable `path` raises `OutputError` at once.
+    (`rerun+http://HOST:9876/proxy`), `serve_web` serves the stream over gRPC on `grpc_port` (all
+    interfaces) and rerun's web viewer on `web_port`, for a browser here or on another machine
+    (`web_url`). The file and the viewer connections are opened on construction, so an unwritable
+    `path` or a port in use raises `OutputError` at once.
+
+    Memory on long runs: `memory_limit` ("25%" of RAM, or e.g. "2GiB") caps the spawned viewer
+    (it drops the oldest data beyond it) and the served stream's buffer for late-joining browsers.
+    A browser's viewer has its own fixed limit (rerun's web viewer drops data at about 2.3 GB).
+    `recording_id` lets several files (a rolling recording's parts) open as one recording.
 
     `image_every` / `depth_every`: log the JPEG image / the depth + disparity every N frames
     (boxes, points and scalars are logged every frame). `disparity_max_px` fixes the colour scale
@@ -137,9 +163,24 @@ class RerunSink:
         depth_every: int = 5,
         jpeg_quality: int = 80,
         disparity_max_px: float | None = None,
+        serve_web: bool = False,
+        web_port: int = WEB_PORT,
+        grpc_port: int = SERVE_GRPC_PORT,
+        memory_limit: str = MEMORY_LIMIT,
+        alert_distance_m: float | None = None,
+        recording_id: str | None = None,
     ) -> None:
-        if path is None and not spawn and connect_url is None:
-            raise ConfigError("rerun sink has nowhere to write: expected a path, spawn=True or a connect_url")
+        if path is None and not spawn and connect_url is None and not serve_web:
+            raise ConfigError(
+                "rerun sink has nowhere to write: expected a path, spawn=True, a connect_url or serve_web=True"
+            )
+        if not _MEMORY.fullmatch(memory_limit.strip()):
+            raise ConfigError(f"rerun memory_limit: expected a size such as 25% or 2GiB, got {memory_limit!r}")
+        for name, port in (("web_port", web_port), ("grpc_port", grpc_port)):
+            if not (isinstance(port, int) and 0 < port < 65536):
+                raise ConfigError(f"rerun {name}: expected a port number 1..65535, got {port!r}")
+        if serve_web and web_port == grpc_port:
+            raise ConfigError(f"rerun web_port and grpc_port must differ, got {web_port} for both")
         for name, value in (("image_every", image_every), ("depth_every", depth_every)):
             if not (isinstance(value, int) and value >= 1):
                 raise ConfigError(f"rerun {name} must be a positive integer, got {value!r}")
@@ -155,6 +196,9 @@ class RerunSink:
         self.jpeg_quality = jpeg_quality
         self.disparity_max_px = disparity_max_px
         self.recording_name = recording_name
+        self.alert_distance_m = alert_distance_m
+        self.web_url: str | None = None
+        self._alerting: set[int] = set()  # track ids in alert
         self._tracks_styled: set[int] = set()
         self._stages_styled: set[str] = set()
         self._video_is_timestamp: bool | None = None
@@ -163,8 +207,21 @@ class RerunSink:
         self._stream: rr.RecordingStream | None = None
         if self.path is not None:
             _check_writable(self.path)
-        stream = rr.RecordingStream(application_id)
-        sinks = _open_sinks(stream, self.path, spawn, connect_url)
+        stream = rr.RecordingStream(application_id, recording_id=recording_id)
+        sinks = _open_sinks(stream, self.path, spawn, connect_url, memory_limit)
+        if serve_web:
+            _check_port_free(web_port, "the rerun web viewer")
+            _check_port_free(grpc_port, "the rerun stream")  # rerun only logs it, later, from its thread
+            try:
+                server = rr.GrpcServerSink(
+                    port=grpc_port,
+                    server_memory_limit=memory_limit,
+                    # the page comes from this machine's web port, under whatever name the browser used
+                    cors_allow_origin=[f"http://*:{web_port}"],
+                )
+            except (RuntimeError, OSError) as e:
+                raise OutputError(f"cannot serve the rerun stream on port {grpc_port}: {e}") from e
+            sinks.append(server)
         try:
             stream.set_sinks(*sinks)
         except RuntimeError as e:
@@ -172,6 +229,12 @@ class RerunSink:
                 f"cannot open the rerun outputs (file {self.path}, spawn={spawn}, connect_url={connect_url}): {e}"
             ) from e
         self._stream = stream
+        if serve_web:
+            try:
+                self.web_url = _serve_web_viewer(web_port, grpc_port)
+            except OutputError:
+                self.close()
+                raise
 
     # --- context manager ---------------------------------------------------------------------
 
@@ -239,6 +302,12 @@ class RerunSink:
             static=True,
         )
         stream.log(ENTITY_SYNC, rr.SeriesLines(names=["sync residual (ms)"], colors=[(120, 120, 120)]), static=True)
+        if self.alert_distance_m is not None:
+            stream.log(
+                ENTITY_ALERT_THRESHOLD,
+                rr.SeriesLines(names=["alert distance"], colors=[ALERT_RGB], widths=[1.0]),
+                static=True,
+            )
 
     def write(self, result: FrameResult) -> None:
         """Log one frame; see the module docstring for what goes where."""
@@ -254,6 +323,9 @@ class RerunSink:
         if result.index % self.depth_every == 0:
             self._log_depth(stream, result.disparity.values_px)
         stream.log(ENTITY_SYNC, rr.Scalars([result.sync_ms]))
+        if result.age_ms is not None:  # live input: how old the pair was when its result came out
+            stream.log(ENTITY_LATENCY, rr.Scalars([result.age_ms]))
+        self._log_alerts(stream, result)
         for stage, ms in result.timings_ms.items():
             entity = f"{ENTITY_TIMING}/{rr.escape_entity_path_part(stage)}"
             if stage not in self._stages_styled:
@@ -366,6 +438,42 @@ class RerunSink:
             static=True,
         )
 
+    def _log_alerts(self, stream: rr.RecordingStream, result: FrameResult) -> None:
+        for event in result.events:
+            level = rr.TextLogLevel.WARN if event.kind == "enter" else rr.TextLogLevel.INFO
+            stream.log(ENTITY_ALERTS, rr.TextLog(event_text(event), level=level))
+            if event.kind == "enter":
+                self._alerting.add(event.track_id)
+            else:
+                self._alerting.discard(event.track_id)
+        if self.alert_distance_m is None:
+            return
+        stream.log(ENTITY_ALERT_THRESHOLD, rr.Scalars([self.alert_distance_m]))
+        # drawn over the people's own boxes and points; empty batches clear them when the alert ends
+        alerting = [t for t in result.tracks if t.track_id in self._alerting]
+        labels = [f"ALERT id {t.track_id} · {_metres(t.distance_m)}" for t in alerting]
+        stream.log(
+            ENTITY_ALERT_BOXES,
+            rr.Boxes2D(
+                array=np.asarray([t.xyxy_px for t in alerting], np.float32).reshape(-1, 4),
+                array_format=rr.Box2DFormat.XYXY,
+                labels=labels,
+                colors=[ALERT_RGB] * len(alerting),
+                radii=ALERT_BOX_RADIUS_PX,
+                show_labels=False,
+            ),
+        )
+        stream.log(
+            ENTITY_ALERT_POINTS,
+            rr.Points3D(
+                np.asarray([t.position_m for t in alerting], np.float32).reshape(-1, 3),
+                labels=labels,
+                colors=[ALERT_RGB] * len(alerting),
+                radii=ALERT_RADIUS_M,
+                show_labels=True,
+            ),
+        )
+
     def _log_depth(self, stream: rr.RecordingStream, disparity_px: np.ndarray) -> None:
         rig = self.rig
         if disparity_px.shape != (rig.height_px, rig.width_px):
@@ -405,10 +513,10 @@ def _check_writable(path: Path) -> None:
 
 
 def _open_sinks(
-    stream: rr.RecordingStream, path: Path | None, spawn: bool, connect_url: str | None
-) -> list[rr.FileSink | rr.GrpcSink]:
+    stream: rr.RecordingStream, path: Path | None, spawn: bool, connect_url: str | None, memory_limit: str
+) -> list[rr.FileSink | rr.GrpcSink | rr.GrpcServerSink]:
     """The rerun sinks for the outputs asked for; `spawn` starts the viewer process here."""
-    sinks: list[rr.FileSink | rr.GrpcSink] = []
+    sinks: list[rr.FileSink | rr.GrpcSink | rr.GrpcServerSink] = []
     if path is not None:
         sinks.append(rr.FileSink(str(path)))
     if connect_url is not None:
@@ -418,11 +526,30 @@ def _open_sinks(
             raise ConfigError(f"bad rerun connect_url {connect_url!r}: {e}") from e
     if spawn:
         # only the viewer process: its connection is one more sink, so it can sit beside a file
-        rr.spawn(port=SPAWN_PORT, connect=False, recording=stream)
+        rr.spawn(port=SPAWN_PORT, connect=False, recording=stream, memory_limit=memory_limit)
         spawned = rr.GrpcSink(f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy")
         if spawned not in sinks:  # set_sinks refuses duplicates (connect_url may name the same one)
             sinks.append(spawned)
     return sinks
+
+
+def _check_port_free(port: int, what: str) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind(("0.0.0.0", port))
+        except OSError as e:
+            raise OutputError(f"cannot serve {what} on port {port}: {e.strerror or e} (choose another port)") from None
+
+
+def _serve_web_viewer(web_port: int, grpc_port: int) -> str:
+    """Serve rerun's web viewer on `web_port`; the URL that opens it on the stream at `grpc_port`."""
+    try:
+        rr.serve_web_viewer(web_port=web_port, open_browser=False)
+    except (RuntimeError, OSError) as e:
+        raise OutputError(f"cannot serve the rerun web viewer on port {web_port}: {e}") from e
+    # `+` would read as a space in a query string; the viewer takes the stream from `url`
+    stream_url = quote(f"rerun+http://localhost:{grpc_port}/proxy", safe=":/")
+    return f"http://localhost:{web_port}/?url={stream_url}"
 
 
 def _half_size(rig: StereoRig) -> tuple[int, int]:
@@ -459,10 +586,11 @@ def blueprint(rig: StereoRig) -> rrb.Blueprint:
     )
     sync = rrb.TimeSeriesView(name="sync residual (ms)", origin=ENTITY_SYNC, plot_legend=rrb.PlotLegend(visible=False))
     timing = rrb.TimeSeriesView(name="stage time (ms)", origin=ENTITY_TIMING)
+    alerts = rrb.TextLogView(name="alerts", origin=ENTITY_ALERTS)
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(image, disparity, column_shares=[1, 1]),
-            rrb.Horizontal(scene, distance, rrb.Vertical(sync, timing), column_shares=[2, 2, 1]),
+            rrb.Horizontal(scene, distance, rrb.Vertical(sync, timing, alerts), column_shares=[2, 2, 1]),
             row_shares=[3, 2],
         ),
         rrb.BlueprintPanel(state="collapsed"),
