@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -29,6 +30,18 @@ def assert_one_line_error(proc: subprocess.CompletedProcess, *fragments: str) ->
     assert "Traceback" not in proc.stderr and lines[0].startswith("stereo-distance: error: ")
     for fragment in fragments:
         assert fragment in lines[0], lines[0]
+
+
+@pytest.fixture(scope="session")
+def truth_boxes(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The bundled sample's non-ignored truth boxes (rectified frame) as a `boxes` replay file."""
+    from pipeline.evaluate import sample_truth
+
+    path = tmp_path_factory.mktemp("truth_boxes") / "truth.jsonl"
+    truth = sample_truth(REPO / "recordings" / "sample")
+    path.write_text("".join(json.dumps({"frame": f, "boxes": [[*p["bbox_xyxy"], 1.0] for p in people if not p["ignore"]]}) + "\n"
+                            for f, people in sorted(truth.items())))
+    return path
 
 
 @pytest.fixture

@@ -304,17 +304,6 @@ def truth_person_at(frame_index: int, xyz_m: list[float], with_ignored: bool = F
                for f, _, xyz in seq if f == frame_index)[::-1]
 
 
-@pytest.fixture(scope="module")
-def truth_boxes(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from pipeline.evaluate import sample_truth
-
-    path = tmp_path_factory.mktemp("alert_boxes") / "truth.jsonl"
-    truth = sample_truth(SAMPLE)
-    path.write_text("".join(json.dumps({"frame": f, "boxes": [[*p["bbox_xyxy"], 1.0] for p in people if not p["ignore"]]}) + "\n"
-                            for f, people in sorted(truth.items())))
-    return path
-
-
 def sample_args(*extra: object) -> list[object]:
     return ["run", SAMPLE / "left.mp4", SAMPLE / "right.mp4", "--calib", SAMPLE / "calib.yaml", "--no-progress", *extra]
 

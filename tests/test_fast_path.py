@@ -7,7 +7,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from pipeline.config import Config, DetectorConfig, DisparityConfig
 from pipeline.run import RunSpec, run
@@ -25,15 +24,6 @@ def _run(tmp_path: Path, region: str, boxes: Path, name: str, frames: int = 30) 
     run(RunSpec(left=str(SAMPLE / "left.mp4"), right=str(SAMPLE / "right.mp4"), calib=str(SAMPLE / "calib.yaml"),
                 config=config, jsonl=out, max_frames=frames))
     return out
-
-
-@pytest.fixture(scope="module")
-def truth_boxes(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("boxes") / "truth.jsonl"
-    truth = truth_in_rectified_frame()
-    path.write_text("".join(json.dumps({"frame": f, "boxes": [[*p["bbox_xyxy"], 1.0] for p in people if not p["ignore"]]}) + "\n"
-                            for f, people in truth.items()))
-    return path
 
 
 def test_box_disparity_covers_a_fraction_of_the_frame() -> None:

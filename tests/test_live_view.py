@@ -25,7 +25,6 @@ from pipeline.sinks.rerun import RerunSink
 from pipeline.sinks.rolling import RollingSink, part_path
 from pipeline.types import StereoRig
 from tests.conftest import REPO, cli, make_result
-from tests.test_alerts import truth_boxes  # noqa: F401 - a fixture
 from tests.test_cli import rrd_verify
 from tests.test_rerun_sink import Recording
 
@@ -128,7 +127,7 @@ def test_rolling_sink_splits_on_stream_time_and_skips_empty_periods(rig: StereoR
         RollingSink(tmp_path / "x.jsonl", 0, JsonlSink)
 
 
-def test_split_minutes_gives_closed_self_contained_parts_that_add_up(tmp_path: Path, truth_boxes: Path) -> None:  # noqa: F811
+def test_split_minutes_gives_closed_self_contained_parts_that_add_up(tmp_path: Path, truth_boxes: Path) -> None:
     """The 10 s sample at 10 fps, split every 3 s: 4 parts of each output, 30+30+30+10 frames."""
     base = {ext: tmp_path / f"out.{ext}" for ext in ("rrd", "mcap", "jsonl")}
     proc = cli("run", SAMPLE / "left.mp4", SAMPLE / "right.mp4", "--calib", SAMPLE / "calib.yaml", "--no-progress",
