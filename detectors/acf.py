@@ -831,11 +831,14 @@ class AcfDetector:
     """`model`: inria or caltech. `min_height_px` sets the largest scale (the image is upsampled when
     it is below the model's trained person height); `max_height_px` the smallest. Boxes are the
     model's person box (aspect 0.41), scores the cascade's sum (the models keep windows above -1).
-    One detector per thread: it keeps its feature buffer between calls."""
+    One detector per thread: it keeps its feature buffer between calls. `threads` > 1 (None: as
+    many as OpenCV uses) computes pyramid octaves side by side: faster on an idle machine, but
+    each octave's scratch is alive at once (+35 MB at 720p); in the pipeline the reading and
+    writing threads already use the second core, so one is the default."""
 
     def __init__(self, model: str = "caltech", min_height_px: float | None = None,
                  max_height_px: float | None = None, models_dir: str | Path | None = None,
-                 threads: int | None = None, box_voting: bool = True) -> None:
+                 threads: int | None = 1, box_voting: bool = True) -> None:
         if model not in MODEL_NAMES:
             raise DetectorError(f"acf: unknown model {model!r}; available: {', '.join(MODEL_NAMES)}")
         self.model = load_model(model, Path(models_dir) if models_dir else MODELS_DIR)
@@ -896,7 +899,7 @@ def _create(model: str | None, options: dict[str, Any]) -> Any:
     if threads is not None and (isinstance(threads, bool) or not float(threads).is_integer() or int(threads) < 1):
         raise DetectorError(f"acf: threads: expected a whole number >= 1, got {threads!r}")
     detector = AcfDetector(model, min_h, shared.max_height_px, rest.get("models_dir"),
-                           None if threads is None else int(threads), bool(voting))
+                           1 if threads is None else int(threads), bool(voting))
     if shared.score_threshold is None:
         shared = dataclasses.replace(shared, score_threshold=DEFAULT_SCORE_THRESHOLD)
     return wrap(detector, shared, native=("min_height_px", "max_height_px"))

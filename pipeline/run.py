@@ -308,6 +308,9 @@ def run(spec: RunSpec) -> Summary:
         # closed after the sinks (LIFO): the last events' lines and commands finish before the run returns
         notifier = stack.enter_context(AlertNotifier(alert_command, lines=spec.alert_lines)) if cfg.alerts.enabled else None
         deadline = None if spec.duration_s is None else t_start + spec.duration_s
+        if spec.live and spec.rrd and spec.split_minutes is None and spec.duration_s is None:
+            log.warning("a live run writes one .rrd until it stops and the rerun writer's memory grows with it "
+                        "(about 13 MB per 1000 frames); --split-minutes 10 keeps it flat")
         if spec.live:
             live = stack.enter_context(_open_live(spec, calibration is None))
             size, sources = live.size, []

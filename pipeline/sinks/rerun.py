@@ -24,6 +24,7 @@ What is logged (entity paths in `pipeline.sinks.names`):
 
 from __future__ import annotations
 
+import datetime
 import logging
 import math
 import re
@@ -207,7 +208,12 @@ class RerunSink:
         self._stream: rr.RecordingStream | None = None
         if self.path is not None:
             _check_writable(self.path)
-        stream = rr.RecordingStream(application_id, recording_id=recording_id)
+        viewers = spawn or connect_url is not None or serve_web
+        # A file alone needs no low latency: fewer, larger chunks. The SDK keeps a little state per
+        # chunk until the file is closed (about 13 MB per 1000 frames this way, 23 MB with rerun's
+        # 0.2 s default), which is why long runs should roll their files (--split-minutes).
+        batcher = None if viewers else rr.ChunkBatcherConfig(flush_tick=FILE_FLUSH_TICK, flush_num_bytes=FILE_FLUSH_BYTES)
+        stream = rr.RecordingStream(application_id, recording_id=recording_id, batcher_config=batcher)
         sinks = _open_sinks(stream, self.path, spawn, connect_url, memory_limit)
         if serve_web:
             _check_port_free(web_port, "the rerun web viewer")
@@ -324,6 +330,9 @@ class RerunSink:
             self._log_depth(stream, result.disparity.values_px)
         stream.log(ENTITY_SYNC, rr.Scalars([result.sync_ms]))
         if result.age_ms is not None:  # live input: how old the pair was when its result came out
+            if "age" not in self._stages_styled:
+                self._stages_styled.add("age")
+                stream.log(ENTITY_LATENCY, rr.SeriesLines(names=["age of the pair (ms)"], colors=[(230, 60, 60)]), static=True)
             stream.log(ENTITY_LATENCY, rr.Scalars([result.age_ms]))
         self._log_alerts(stream, result)
         for stage, ms in result.timings_ms.items():
@@ -504,6 +513,10 @@ class RerunSink:
         return self._stream
 
 
+FILE_FLUSH_TICK = datetime.timedelta(seconds=1)
+FILE_FLUSH_BYTES = 8 * 1024 * 1024
+
+
 def _check_writable(path: Path) -> None:
     try:
         with open(path, "wb"):
@@ -585,7 +598,8 @@ def blueprint(rig: StereoRig) -> rrb.Blueprint:
         name="distance (m)", origin=ENTITY_DISTANCE, plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftTop)
     )
     sync = rrb.TimeSeriesView(name="sync residual (ms)", origin=ENTITY_SYNC, plot_legend=rrb.PlotLegend(visible=False))
-    timing = rrb.TimeSeriesView(name="stage time (ms)", origin=ENTITY_TIMING)
+    # live runs add the age of each result's pair to the stage times it is made of
+    timing = rrb.TimeSeriesView(name="stage time, age (ms)", contents=[f"{ENTITY_TIMING}/**", ENTITY_LATENCY])
     alerts = rrb.TextLogView(name="alerts", origin=ENTITY_ALERTS)
     return rrb.Blueprint(
         rrb.Vertical(
