@@ -75,6 +75,6 @@ def test_committed_benchmark_figures_are_complete() -> None:
     for size in ("1280x720", "640x360"):
         r = figures["sizes"][size]
         assert r["frames"] > 100 and r["fps_steady"] > 0 and r["peak_rss_mb"] > 0
-        assert {"detect", "disparity", "range", "track", "sink.jsonl", "sink.mcap", "sink.rerun"} <= set(r["stage_ms"])
-        assert {"decode", "remap", "detect", "disparity", "jpeg"} <= set(r["kernel_ms"])
+        assert {"detect", "flow", "disparity", "range", "track", "sink.jsonl", "sink.mcap", "sink.rerun"} <= set(r["stage_ms"])
+        assert {"decode", "remap", "detect", "flow", "disparity", "jpeg"} <= set(r["kernel_ms"])
     assert figures["config"]["disparity"]["region"] == "boxes"
