@@ -41,8 +41,9 @@ class Stages:
 
 
 def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResult]:
-    """Per pair: rectify, detect (or carry the tracks' boxes on skipped frames), disparity (the
-    boxes only, plus a coarse dense map now and then, or the full frame), range, track."""
+    """Per pair: rectify, detect (or, on the frames the detector skips, move the last frame's
+    people by optical flow), disparity (the boxes only, each searched near its last disparity,
+    plus a coarse dense map now and then; or the full frame), range, track."""
     rig = stages.rectifier.rig
     clock = time.perf_counter
     source = iter(frames)
