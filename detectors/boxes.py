@@ -5,13 +5,13 @@ One line per frame: `{"frame": i, "boxes": [[x1, y1, x2, y2, score], ...]}` in r
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from detectors import register
 from pipeline.errors import DetectorError
+from pipeline.jsonlines import json_lines
 from pipeline.types import Detection
 
 
@@ -34,14 +34,7 @@ class BoxReplay:
             raise DetectorError(f"{path}: no such boxes file") from None
         except (OSError, UnicodeDecodeError) as e:
             raise DetectorError(f"{path}: cannot read boxes file ({e})") from None
-        for number, line in enumerate(lines, 1):
-            if not line.strip():
-                continue
-            where = f"{path}:{number}"
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise DetectorError(f"{where}: not JSON ({e.msg})") from None
+        for where, record, _ in json_lines(lines, path, DetectorError):
             if not isinstance(record, dict) or not isinstance(record.get("frame"), int) or not isinstance(record.get("boxes"), list):
                 raise DetectorError(f'{where}: expected {{"frame": int, "boxes": [...]}}')
             self._boxes.setdefault(record["frame"], []).extend(_parse_box(b, where) for b in record["boxes"])

@@ -32,6 +32,7 @@ from typing import Any
 
 from pipeline.config import Config, DetectorConfig, override
 from pipeline.errors import ConfigError, OutputError, StereoDistanceError
+from pipeline.jsonlines import json_lines
 from pipeline.run import RunSpec, run
 from pipeline.sinks.record import is_frame_record
 
@@ -146,14 +147,7 @@ def _read_jsonl(path: Path) -> Iterable[tuple[str, dict[str, Any]]]:
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path}: cannot read the JSONL manifest ({e})") from None
     rows = []
-    for number, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        where = f"{path}:{number}"
-        try:
-            raw = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise ConfigError(f"{where}: not JSON ({e.msg})") from None
+    for where, raw, line in json_lines(lines, path, ConfigError):
         if not isinstance(raw, dict):
             raise ConfigError(f'{where}: expected an object such as {{"left": ..., "right": ..., "calib": ...}}, got {line.strip()[:40]}')
         _check_keys(where, list(raw))
