@@ -322,3 +322,29 @@ def test_size_per_frame_is_small(rig: StereoRig, tmp_path: Path) -> None:
     per_frame = os.path.getsize(path) / 10
     # 320x240 random noise: ~60 kB as JPEG q80; 768x576 real images come out at 50-100 kB
     assert per_frame < 150_000, per_frame
+
+
+def _os_threads() -> int:
+    return len(os.listdir("/proc/self/task"))  # rerun's threads are native: threading cannot see them
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="counts threads through /proc")
+def test_closed_sinks_release_rerun_threads(rig: StereoRig, tmp_path: Path) -> None:
+    """A rolling recording opens a sink per part for as long as the run lasts: a closed sink must
+    give back its stream's threads (and the blueprint helper's), or memory grows with every part."""
+    results = [make_result(rig, i) for i in range(3)]
+
+    def one_part(k: int) -> Path:
+        path = tmp_path / f"part-{k}.rrd"
+        with RerunSink(rig, path=path, recording_name="parts", recording_id="same-recording") as sink:
+            for result in results:
+                sink.write(result)
+        return path
+
+    one_part(0)
+    before = _os_threads()
+    paths = [one_part(k) for k in range(1, 6)]
+    assert _os_threads() <= before, "threads left behind by closed rerun sinks"
+    for path in paths:  # and every part still has its layout
+        verify(path)
+        assert len(RrdReader(path).blueprints()) == 1

@@ -197,6 +197,7 @@ class RerunSink:
         self.jpeg_quality = jpeg_quality
         self.disparity_max_px = disparity_max_px
         self.recording_name = recording_name
+        self.application_id = application_id
         self.alert_distance_m = alert_distance_m
         self.web_url: str | None = None
         self._alerting: set[int] = set()  # track ids in alert
@@ -251,7 +252,7 @@ class RerunSink:
         self._entered = True
         if self.recording_name is not None:
             stream.send_recording_name(self.recording_name)
-        stream.send_blueprint(blueprint(self.rig), make_active=True, make_default=True)
+        _send_blueprint(stream, blueprint(self.rig), self.application_id)
         self._log_static(stream)
         return self
 
@@ -278,6 +279,10 @@ class RerunSink:
             raise OutputError(f"rerun sink could not flush its outputs (file {self.path}): {e}") from e
         finally:
             stream.disconnect()
+            del stream
+            # The SDK keeps a dropped stream, with its batcher and writer threads (~2.5 MB), until
+            # orphans are swept, as rr.init does; without this a rolling recording leaks one per part.
+            rr.bindings.flush_and_cleanup_orphaned_recordings()
 
     # --- data ----------------------------------------------------------------------------------
 
@@ -511,6 +516,22 @@ class RerunSink:
         if self._stream is None:
             raise RuntimeError("RerunSink is closed")
         return self._stream
+
+
+def _send_blueprint(stream: rr.RecordingStream, layout: rrb.Blueprint, application_id: str) -> None:
+    """`stream.send_blueprint(layout)` without its leak: rerun 0.41 logs the layout through a helper
+    stream that its own memory sink keeps alive, two threads and a few MB per call, forever. A
+    rolling recording sends one per part, so the helper is made here and disconnected once sent."""
+    helper = rr.RecordingStream._from_native(
+        rr.bindings.new_blueprint(application_id=application_id, make_default=False, make_thread_default=False,
+                                  default_enabled=True)
+    )
+    try:
+        helper.set_time("blueprint", sequence=0)
+        layout._log_to_stream(helper)
+        rr.bindings.send_blueprint(helper.memory_recording().storage, True, True, recording=stream.to_native())
+    finally:
+        helper.disconnect()
 
 
 FILE_FLUSH_TICK = datetime.timedelta(seconds=1)
