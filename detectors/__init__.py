@@ -15,12 +15,17 @@ from detectors.base import Detector
 from pipeline.errors import DetectorError
 
 _FACTORIES: dict[str, Callable[..., Detector]] = {}
+_BY_HEIGHT: set[str] = set()  # detectors that search at the scale of `min_height_px` (cost grows as it falls)
 _MODULES = ("detectors.hog", "detectors.boxes", "detectors.acf", "detectors.onnx")
 
 
-def register(name: str) -> Callable[[Callable[..., Detector]], Callable[..., Detector]]:
+def register(name: str, *, by_height: bool = False) -> Callable[[Callable[..., Detector]], Callable[..., Detector]]:
+    """`by_height`: the detector scales its search to its `min_height_px` option (see `searches_by_height`)."""
+
     def decorate(factory: Callable[..., Detector]) -> Callable[..., Detector]:
         _FACTORIES[name] = factory
+        if by_height:
+            _BY_HEIGHT.add(name)
         return factory
 
     return decorate
@@ -36,6 +41,12 @@ def available() -> list[str]:
     return sorted(_FACTORIES)
 
 
+def searches_by_height(name: str) -> bool:
+    """Whether `name` looks for people at the scale of its `min_height_px` (others only filter by it)."""
+    _load()
+    return name in _BY_HEIGHT
+
+
 def create(name: str, **options: Any) -> Detector:
     """The detector called `name`; unknown names and options are DetectorErrors listing the valid ones."""
     _load()
@@ -47,4 +58,4 @@ def create(name: str, **options: Any) -> Detector:
         raise DetectorError(f"detector {name!r}: bad options ({e})") from None
 
 
-__all__ = ["Detector", "available", "create", "register"]
+__all__ = ["Detector", "available", "create", "register", "searches_by_height"]

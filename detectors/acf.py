@@ -905,16 +905,16 @@ def _create(model: str | None, options: dict[str, Any]) -> Any:
     return wrap(detector, shared, native=("min_height_px", "max_height_px"))
 
 
-@register("acf")
+@register("acf", by_height=True)
 def create_acf(**options: Any) -> Any:
     return _create(None, options)
 
 
-@register("acf-inria")
+@register("acf-inria", by_height=True)
 def create_acf_inria(**options: Any) -> Any:
     return _create("inria", options)
 
 
-@register("acf-caltech")
+@register("acf-caltech", by_height=True)
 def create_acf_caltech(**options: Any) -> Any:
     return _create("caltech", options)

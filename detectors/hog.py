@@ -59,6 +59,6 @@ class HogDetector:
         return out
 
 
-@register("hog")
+@register("hog", by_height=True)
 def create_hog(**options: object) -> HogDetector:
     return HogDetector(**options)  # type: ignore[arg-type]

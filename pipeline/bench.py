@@ -100,7 +100,7 @@ def kernel_ms(left: str, right: str, calib: str, config: Config, jsonl: Path, fr
     calibration = load_calibration(calib)
     rect = Rectifier(calibration, calibration.size)  # type: ignore[arg-type]
     matcher = DisparityMatcher(rect.rig, config.disparity)
-    detector = detectors.create(config.detector.name, **config.detector.options)
+    detector = detectors.create(config.detector.name, **config.detector.options_for(rect.rig.focal_px))
     records = [r for r in map(json.loads, jsonl.read_text().splitlines()) if "event" not in r]
     people = {r["frame"]: [(tuple(p["bbox_xyxy"]), p["disparity_px"]) for p in r["people"]] for r in records}
     caps = [cv2.VideoCapture(left), cv2.VideoCapture(right)]

@@ -27,7 +27,11 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--detector", help="person detector: acf (default), acf-inria, acf-caltech, hog, onnx, or boxes")
     g.add_argument("--model", type=Path, help="ONNX model file for --detector onnx")
     g.add_argument("--boxes", type=Path, help="JSONL boxes to replay with --detector boxes")
-    g.add_argument("--min-person-px", type=float, help="smallest person height (px) the detector looks for")
+    g.add_argument("--detect-range", type=float, metavar="M",
+                   help="look for people out to M metres (default 20): acf and hog search down to the "
+                        "height a 1.75 m person has there, from the calibration's focal length")
+    g.add_argument("--min-person-px", type=float, help="smallest person height (px) the detector looks for "
+                                                       "(instead of --detect-range)")
     g.add_argument("--disparity", choices=("sgbm", "bm"), help="matcher (default sgbm)")
     g.add_argument("--sgbm-mode", choices=("sgbm", "3way", "hh", "hh4"), help="SGBM variant (default 3way)")
     g.add_argument("--num-disparities", type=int, help="disparity search range (multiple of 16; default from --min-distance)")
@@ -173,7 +177,8 @@ def config_from_args(args: argparse.Namespace) -> Config:
         output = override(output, image_every=args.image_every, depth_every=args.depth_every)
     return dataclasses.replace(
         cfg,
-        detector=override(dataclasses.replace(detector, name=name, options=options), every=args.detect_every),
+        detector=override(dataclasses.replace(detector, name=name, options=options), every=args.detect_every,
+                          range_m=args.detect_range),
         disparity=override(
             cfg.disparity,
             method=args.disparity,

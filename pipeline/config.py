@@ -125,6 +125,7 @@ class TrackingConfig:
 
 
 DEFAULT_DETECT_EVERY = 5
+PERSON_HEIGHT_M = 1.75  # the person `range_m` is about: an adult, standing
 
 
 @dataclass(frozen=True, slots=True)
@@ -135,14 +136,31 @@ class DetectorConfig:
     sample that finds as many people as HOG on every frame (93 %) at a fifth of ACF's cost, and
     ACF itself is twice as fast as HOG at 720p. `--quality` detects on every frame, and so does
     the `boxes` replay (its boxes cost nothing and may belong to unrelated frames).
+
+    `range_m`: people are looked for out to this distance. Detectors that search at the scale of
+    the smallest person (acf, hog) get `min_height_px` = focal length x 1.75 m / range_m unless
+    `options` sets it, so the same people are found at any resolution: 61 px on the bundled sample,
+    102 px at 720p with the same lens, where a fixed 60 px would upsample the image 1.7x to look
+    for people twice as far away and cost ACF 3x the time.
     """
 
     name: str = "acf"
     options: dict[str, Any] = field(default_factory=dict)
     every: int = 0  # run the detector every N frames, optical flow carrying the boxes between; 0: auto
+    range_m: float = 20.0
 
     def __post_init__(self) -> None:
         _check(self.every >= 0, f"detector.every: expected 0 (auto) or >= 1, got {self.every}")
+        _check(math.isfinite(self.range_m) and self.range_m > 0, f"detector.range_m: expected > 0 metres, got {self.range_m}")
+
+    def options_for(self, focal_px: float) -> dict[str, Any]:
+        """The factory's options for a camera of this focal length (see `range_m`)."""
+        import detectors
+
+        options = dict(self.options)
+        if "min_height_px" not in options and detectors.searches_by_height(self.name):
+            options["min_height_px"] = round(focal_px * PERSON_HEIGHT_M / self.range_m, 1)
+        return options
 
     @property
     def cadence(self) -> int:

@@ -331,7 +331,7 @@ def run(spec: RunSpec) -> Summary:
         rectifier = rectifier_for(spec.calib, calibration, size, spec.left, spec.right)
         summary.approximate = getattr(rectifier, "approximate", False)
         rig = rectifier.rig
-        detector_options = dict(cfg.detector.options)
+        detector_options = cfg.detector.options_for(rig.focal_px)
         stages = Stages(
             rectifier=rectifier,
             matcher=DisparityMatcher(rig, cfg.disparity),

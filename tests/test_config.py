@@ -67,6 +67,7 @@ BAD = [
     (DisparityConfig, "region", {"region": "everywhere"}),
     (DisparityConfig, "dense_scale", {"dense_scale": 0.0}),
     (DetectorConfig, "every", {"every": -1}),
+    (DetectorConfig, "range_m", {"range_m": 0.0}),
     (PairingConfig, "min_confidence", {"min_confidence": 1.5}),
     (PairingConfig, "max_offset_s", {"max_offset_s": 0.0}),
     (PairingConfig, "window_s", {"window_s": -3.0}),
@@ -97,6 +98,17 @@ def write(tmp_path: Path, text: str) -> Path:
 @pytest.mark.parametrize("cls", STAGES + [Config], ids=lambda c: c.__name__)
 def test_defaults_construct(cls: type) -> None:
     assert isinstance(cls(), cls)
+
+
+def test_detector_range_sets_the_smallest_person_for_detectors_that_search_by_height() -> None:
+    cfg = DetectorConfig()
+    assert cfg.options_for(700.0) == {"min_height_px": 61.2}  # 1.75 m at 20 m through f = 700 px
+    assert DetectorConfig(range_m=10.0).options_for(700.0) == {"min_height_px": 122.5}
+    assert DetectorConfig(options={"min_height_px": 80}).options_for(700.0) == {"min_height_px": 80}
+    assert DetectorConfig(name="hog").options_for(1166.7)["min_height_px"] == 102.1
+    # boxes and onnx only filter by height: a derived minimum would drop what they found
+    assert DetectorConfig(name="boxes", options={"path": "b.jsonl"}).options_for(700.0) == {"path": "b.jsonl"}
+    assert DetectorConfig(name="onnx").options_for(700.0) == {}
 
 
 def test_defaults_nest() -> None:
