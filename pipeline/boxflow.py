@@ -29,7 +29,8 @@ _MAX_SCALE_STEP = 0.1  # between two frames a person's image grows or shrinks le
 class BoxFlow:
     """`(prev_grey, grey, boxes) → [box or None]`, one per input box, in order."""
 
-    def __init__(self, window_px: int = 15, levels: int = 2) -> None:
+    def __init__(self, window_px: int = 11, levels: int = 2) -> None:
+        # 11 px windows: on the sample the same recall as 15 px (93.0 vs 92.8 %) for half the LK time
         self.lk = dict(
             winSize=(window_px, window_px),
             maxLevel=levels,
