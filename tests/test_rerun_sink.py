@@ -33,7 +33,7 @@ from pipeline.sinks.names import (
     ENTITY_WORLD,
 )
 from pipeline.sinks import rerun as rerun_sink
-from pipeline.sinks.rerun import RerunSink, depth_mm, person_label, track_entity
+from pipeline.sinks.rerun import RerunSink, depth_mm, disparity_colormap, person_label, track_entity
 from pipeline.types import Detection, FrameResult, Observation, Person, StereoRig, Track
 from tests.conftest import make_result
 
@@ -348,3 +348,13 @@ def test_closed_sinks_release_rerun_threads(rig: StereoRig, tmp_path: Path) -> N
     for path in paths:  # and every part still has its layout
         verify(path)
         assert len(RrdReader(path).blueprints()) == 1
+
+
+def test_disparity_colormap_is_turbo_over_the_range_and_black_where_invalid() -> None:
+    d = np.array([[0.0, 32.0, 64.0, 100.0, np.nan, -3.0]], np.float32)
+    bgr = disparity_colormap(d, 64.0)
+    turbo = cv2.applyColorMap(np.array([[0, 128, 255, 255, 0, 0]], np.uint8), cv2.COLORMAP_TURBO)
+    assert bgr.shape == (1, 6, 3) and bgr.dtype == np.uint8
+    assert np.array_equal(bgr[0, :4], turbo[0, :4])  # 32 of 64 is the middle; beyond the top saturates
+    assert np.array_equal(bgr[0, 4], [0, 0, 0])  # NaN: no disparity
+    assert np.array_equal(bgr[0, 5], turbo[0, 5])  # below zero: the bottom colour

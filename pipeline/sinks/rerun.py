@@ -110,12 +110,10 @@ def depth_mm(disparity_px: np.ndarray, rig: StereoRig) -> np.ndarray:
 
 def disparity_colormap(disparity_px: np.ndarray, max_px: float) -> np.ndarray:
     """HxW float32 disparity → HxWx3 BGR uint8, turbo over [0, max_px], black where invalid."""
-    valid = np.isfinite(disparity_px)
-    scaled = np.nan_to_num(disparity_px, nan=0.0) * np.float32(255.0 / max_px)
-    u8 = np.clip(scaled, 0, 255).astype(np.uint8)
-    bgr = cv2.applyColorMap(u8, cv2.COLORMAP_TURBO)
-    bgr[~valid] = 0
-    return bgr
+    valid = cv2.compare(disparity_px, disparity_px, cv2.CMP_EQ)  # 255 except at NaN
+    d = cv2.max(cv2.patchNaNs(disparity_px.copy(), 0.0), 0.0)
+    u8 = cv2.convertScaleAbs(d, alpha=255.0 / max_px)  # saturates at 255
+    return cv2.copyTo(cv2.applyColorMap(u8, cv2.COLORMAP_TURBO), valid, np.zeros((*u8.shape, 3), np.uint8))
 
 
 def _metres(distance_m: float | None) -> str:
