@@ -1,5 +1,6 @@
-"""`stereo-distance bench`: the real pipeline's speed at 1280x720 and 640x360, with the bare
-OpenCV kernels it calls timed on the same frames, so our own overhead is a visible ratio.
+"""`stereo-distance bench`: the real pipeline's speed at 1280x720 and 640x360, with the CPU time of
+the OpenCV kernels (and the detector) it calls measured in the same run, so our own overhead is a
+visible ratio.
 
 Inputs are the bundled sample (or a given recording) scaled to each size — isotropically, then
 cropped, with the calibration scaled to match — and played forwards and backwards a few times so
@@ -10,11 +11,9 @@ Each size runs in its own process, so its peak resident memory is its own.
 from __future__ import annotations
 
 import dataclasses
-import json
 import multiprocessing
 import resource
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
@@ -82,87 +81,22 @@ def prepare(left: str, right: str, calib_path: str, size: tuple[int, int], loops
     return paths[0], paths[1], str(calib_out)
 
 
-def _time(fn: Any, *args: Any) -> float:
-    """CPU milliseconds of one call, all threads of the process (OpenCV's included)."""
-    t0 = time.process_time()
-    fn(*args)
-    return (time.process_time() - t0) * 1e3
-
-
-def kernel_ms(left: str, right: str, calib: str, config: Config, jsonl: Path, frames: int) -> dict[str, float]:
-    """Per-frame CPU ms of the OpenCV calls the pipeline makes, made bare on the same frames."""
-    import detectors
-    from pipeline.disparity import DisparityMatcher
-    from pipeline.boxflow import BoxFlow
-    from pipeline.process import disparity_hints
-    from pipeline.rectify import Rectifier
-
-    calibration = load_calibration(calib)
-    rect = Rectifier(calibration, calibration.size)  # type: ignore[arg-type]
-    matcher = DisparityMatcher(rect.rig, config.disparity)
-    detector = detectors.create(config.detector.name, **config.detector.options_for(rect.rig.focal_px))
-    records = [r for r in map(json.loads, jsonl.read_text().splitlines()) if "event" not in r]
-    people = {r["frame"]: [(tuple(p["bbox_xyxy"]), p["disparity_px"]) for p in r["people"]] for r in records}
-    caps = [cv2.VideoCapture(left), cv2.VideoCapture(right)]
-    maps = rect._maps
-    out = {"decode": 0.0, "remap": 0.0, "grey": 0.0, "detect": 0.0, "flow": 0.0, "disparity": 0.0, "jpeg": 0.0}
-    flow, previous = BoxFlow(), None
-    dcfg, n = config.disparity, 0
-    clock = time.process_time
-    for k in range(frames):
-        t0 = clock()
-        images = [c.read()[1] for c in caps]
-        out["decode"] += (clock() - t0) * 1e3
-        if images[0] is None or images[1] is None:
-            break
-        n += 1
-        t0 = clock()
-        rl = cv2.remap(images[0], *maps[0], cv2.INTER_LINEAR) if maps else images[0]
-        rr_ = cv2.remap(images[1], *maps[1], cv2.INTER_LINEAR) if maps else images[1]
-        out["remap"] += (clock() - t0) * 1e3
-        t0 = clock()
-        gl, gr = cv2.cvtColor(rl, cv2.COLOR_BGR2GRAY), cv2.cvtColor(rr_, cv2.COLOR_BGR2GRAY)
-        out["grey"] += (clock() - t0) * 1e3
-        if k % config.detector.cadence == 0:
-            out["detect"] += _time(detector, rl)
-        elif people.get(k - 1):  # the boxes are carried by optical flow, both ways
-            r0, r1, start = flow.points([box for box, _ in people[k - 1]], gl.shape[0])
-            t0 = clock()
-            moved = cv2.calcOpticalFlowPyrLK(previous[r0:r1], gl[r0:r1], start, None, **flow.lk)[0]
-            cv2.calcOpticalFlowPyrLK(gl[r0:r1], previous[r0:r1], moved, None, **flow.lk)
-            out["flow"] += (clock() - t0) * 1e3
-        previous = gl
-        if dcfg.region == "full":
-            out["disparity"] += _time(matcher._matcher.compute, gl, gr)
-        else:
-            if k % config.output.depth_every == 0:  # the run logs depth to rerun on these frames
-                small = [cv2.resize(g, None, fx=dcfg.dense_scale, fy=dcfg.dense_scale, interpolation=cv2.INTER_AREA) for g in (gl, gr)]
-                out["disparity"] += _time(matcher._small_matcher(dcfg.dense_scale).compute, *small)
-            frame_boxes = [box for box, _ in people.get(k, [])]
-            for win in matcher.windows(gl.shape, frame_boxes, disparity_hints(frame_boxes, people.get(k - 1, []))):
-                a = np.ascontiguousarray(gl[win.r0 : win.r1, win.s0 : win.e1])
-                b = np.ascontiguousarray(gr[win.r0 : win.r1, win.s0 : win.e1])
-                out["disparity"] += _time(win.compute, a, b)
-        if k % config.output.image_every == 0:
-            out["jpeg"] += _time(cv2.imencode, ".jpg", rl, [cv2.IMWRITE_JPEG_QUALITY, config.output.jpeg_quality])
-    return {k: v / max(1, n) for k, v in out.items()}
-
-
 def bench_one(left: str, right: str, calib: str, config: Config, work: str) -> dict[str, Any]:
-    """Run the pipeline with every output, then the bare kernels; in a fresh process."""
-    from pipeline.run import RunSpec, run
+    """Run the pipeline with every output and the kernel meter on; in a fresh process."""
+    from pipeline.kernels import KERNELS
+    from pipeline.run import KERNEL_SAMPLE_EVERY, RunSpec, run
 
     outdir = Path(work)
     spec = RunSpec(left=left, right=right, calib=calib, config=config, rrd=outdir / "bench.rrd",
                    mcap=outdir / "bench.mcap", jsonl=outdir / "bench.jsonl")
+    KERNELS.enabled = True
     summary = run(spec)
-    done, cpu = list(summary.done_s), list(summary.done_cpu_s)
+    done = list(summary.done_s)
     half = len(done) // 2
-    steady_fps = (len(done) - 1 - half) / (done[-1] - done[half]) if len(done) > 4 else float("nan")
     # the second half only: no imports, model loading or offset estimation, the steady state
-    cpu_ms = (cpu[-1] - cpu[half]) * 1e3 / max(1, len(cpu) - 1 - half) if len(cpu) > 4 else float("nan")
+    steady_fps = (len(done) - 1 - half) / (done[-1] - done[half]) if len(done) > 4 else float("nan")
     gaps = np.diff(done[half:]) * 1e3
-    figures = {
+    figures: dict[str, Any] = {
         "frames": summary.processed,
         "fps": summary.processed / summary.wall_s,
         "fps_steady": steady_fps,
@@ -171,14 +105,19 @@ def bench_one(left: str, right: str, calib: str, config: Config, work: str) -> d
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "sync_mode": summary.pairing.mode,
     }
-    kernels = kernel_ms(left, right, calib, config, outdir / "bench.jsonl", summary.processed)
+    samples = summary.kernel_samples
+    if len(samples) < 2:
+        raise ConfigError(f"bench: {summary.processed} pairs are too few to measure (at least {2 * KERNEL_SAMPLE_EVERY})")
+    # CPU time, not wall time: threads overlap stages, and the machine lends its second core only in
+    # bursts, so only CPU time compares the pipeline's work with its kernels'. Both come from the
+    # same stretch of the same run.
+    first, last = min(samples[:-1], key=lambda s: abs(s[0] - summary.processed // 2)), samples[-1]
+    frames = last[0] - first[0]
+    kernels = {k: (v - first[2].get(k, 0.0)) / frames for k, v in last[2].items()}
     figures["kernel_ms"] = kernels
-    kernel_total = sum(kernels.values())
-    figures["kernel_ms_total"] = kernel_total
-    # CPU time, not wall time: threads overlap stages, and the machine lends its second core
-    # only in bursts, so only CPU time compares the pipeline's work with the bare kernels'
-    figures["cpu_ms_per_frame"] = cpu_ms
-    figures["overhead_fraction"] = (cpu_ms - kernel_total) / cpu_ms
+    figures["kernel_ms_total"] = sum(kernels.values())
+    figures["cpu_ms_per_frame"] = (last[1] - first[1]) * 1e3 / frames
+    figures["overhead_fraction"] = 1.0 - figures["kernel_ms_total"] / figures["cpu_ms_per_frame"]
     return figures
 
 
@@ -201,9 +140,9 @@ def report(results: dict[str, Any]) -> list[str]:
         lines.append(f"{name}: {r['fps_steady']:.1f} fps steady ({r['fps']:.1f} over the whole run of {r['frames']} pairs), "
                      f"peak memory {r['peak_rss_mb']:.0f} MB")
         lines.append("  pipeline ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["stage_ms"].items()))
-        lines.append("  bare kernels, CPU ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["kernel_ms"].items())
+        lines.append("  kernels in the run, CPU ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["kernel_ms"].items())
                      + f" (total {r['kernel_ms_total']:.1f})")
-        lines.append(f"  CPU per frame {r['cpu_ms_per_frame']:.1f} ms, of which beyond the bare kernels (our own code): "
+        lines.append(f"  CPU per frame {r['cpu_ms_per_frame']:.1f} ms, of which beyond the kernels (our own code and the sinks' libraries): "
                      f"{100 * r['overhead_fraction']:.1f} %")
     return lines
 

@@ -16,6 +16,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from pipeline.kernels import KERNELS
+
 Box = tuple[float, float, float, float]
 
 _GRID = (5, 8)  # columns × rows of points per box
@@ -46,8 +48,8 @@ class BoxFlow:
         r0, r1, start = self.points(boxes, h)
         # LK builds both images' pyramids on every call: give it only the boxes' band of rows
         band_prev, band = prev_grey[r0:r1], grey[r0:r1]
-        moved, ok, _ = cv2.calcOpticalFlowPyrLK(band_prev, band, start, None, **self.lk)
-        back, ok_back, _ = cv2.calcOpticalFlowPyrLK(band, band_prev, moved, None, **self.lk)
+        moved, ok, _ = KERNELS.timed("flow", cv2.calcOpticalFlowPyrLK, band_prev, band, start, None, **self.lk)
+        back, ok_back, _ = KERNELS.timed("flow", cv2.calcOpticalFlowPyrLK, band, band_prev, moved, None, **self.lk)
         good = (ok.ravel() == 1) & (ok_back.ravel() == 1)
         good &= np.linalg.norm((back - start).reshape(-1, 2), axis=1) <= _MAX_ROUND_TRIP_PX
         n = len(self._unit)

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from pipeline.config import DisparityConfig
+from pipeline.kernels import KERNELS
 from pipeline.types import Disparity, StereoRig
 
 _SGBM_MODES = {
@@ -57,7 +58,7 @@ class Window:
 
     def compute(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         self.matcher.setMinDisparity(self.low)  # the narrow matcher is shared by every hinted box
-        return self.matcher.compute(left, right)
+        return KERNELS.timed("disparity", self.matcher.compute, left, right)
 
 
 def _settled(values: np.ndarray, low: int, span: int) -> bool:
@@ -113,7 +114,7 @@ class DisparityMatcher:
         )
 
     def __call__(self, left_grey: np.ndarray, right_grey: np.ndarray) -> Disparity:
-        return Disparity(_to_pixels(self._matcher.compute(left_grey, right_grey)))
+        return Disparity(_to_pixels(KERNELS.timed("disparity", self._matcher.compute, left_grey, right_grey)))
 
     def regions(
         self,
@@ -178,9 +179,11 @@ class DisparityMatcher:
         """A full-frame map at `scale` of the resolution (for viewing), upsampled back to full size."""
         if scale >= 1.0:
             return self(left_grey, right_grey)
-        small = [cv2.resize(g, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) for g in (left_grey, right_grey)]
-        raw = self._small_matcher(scale).compute(*small)
-        values = cv2.resize(_to_pixels(raw), (left_grey.shape[1], left_grey.shape[0]), interpolation=cv2.INTER_NEAREST)
+        small = [KERNELS.timed("disparity", cv2.resize, g, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+                 for g in (left_grey, right_grey)]
+        raw = KERNELS.timed("disparity", self._small_matcher(scale).compute, *small)
+        values = KERNELS.timed("disparity", cv2.resize, _to_pixels(raw), (left_grey.shape[1], left_grey.shape[0]),
+                               interpolation=cv2.INTER_NEAREST)
         values /= scale
         return Disparity(values, coverage=scale * scale)
 

@@ -15,6 +15,7 @@ from typing import Any, TypeVar
 
 import cv2
 
+from pipeline.kernels import KERNELS
 from pipeline.sinks.base import Sink
 from pipeline.types import FrameResult
 
@@ -98,7 +99,7 @@ class SinkWriter:
             try:
                 if self.wants_image(result.index):
                     t0 = time.perf_counter()
-                    ok, buf = cv2.imencode(".jpg", result.image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+                    ok, buf = KERNELS.timed("jpeg", cv2.imencode, ".jpg", result.image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
                     if ok:
                         result = result.with_jpeg(buf.tobytes())
                     self._add("sink.jpeg", t0)

@@ -17,6 +17,7 @@ from detectors.base import Detector
 from pipeline.boxflow import BoxFlow
 from pipeline.config import DisparityConfig, RangingConfig
 from pipeline.disparity import DisparityMatcher
+from pipeline.kernels import KERNELS
 from pipeline.ranging import locate
 from pipeline.rectify import Rectifier
 from pipeline.tracking import Tracker
@@ -56,12 +57,12 @@ def process(frames: Iterable[StereoFrame], stages: Stages) -> Iterator[FrameResu
             return
         t1 = clock()
         rect = stages.rectifier(frame)
-        left_grey = cv2.cvtColor(rect.left, cv2.COLOR_BGR2GRAY)
-        right_grey = cv2.cvtColor(rect.right, cv2.COLOR_BGR2GRAY)
+        left_grey = KERNELS.timed("grey", cv2.cvtColor, rect.left, cv2.COLOR_BGR2GRAY)
+        right_grey = KERNELS.timed("grey", cv2.cvtColor, rect.right, cv2.COLOR_BGR2GRAY)
         t2 = clock()
         detected = k % stages.detect_every == 0
         if detected:
-            detections = stages.detector(rect.left, frame_index=frame.index)
+            detections = KERNELS.timed("detect", stages.detector, rect.left, frame_index=frame.index)
         elif stages.box_flow is not None and previous_grey is not None:
             moved = stages.box_flow(previous_grey, left_grey, [o.detection.xyxy_px for o in previous])
             detections = [Detection(box, o.detection.score) for box, o in zip(moved, previous) if box is not None]

@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 
 from pipeline.calibration import AnyCalibration, Calibration
+from pipeline.kernels import KERNELS
 from pipeline.types import StereoFrame, StereoRig
 
 
@@ -60,8 +61,8 @@ def remap_pair(frame: StereoFrame, maps: Maps) -> StereoFrame:
     return StereoFrame(
         index=frame.index,
         timestamp_ns=frame.timestamp_ns,
-        left=cv2.remap(frame.left, lx, ly, cv2.INTER_LINEAR),
-        right=cv2.remap(frame.right, rx, ry, cv2.INTER_LINEAR),
+        left=KERNELS.timed("remap", cv2.remap, frame.left, lx, ly, cv2.INTER_LINEAR),
+        right=KERNELS.timed("remap", cv2.remap, frame.right, rx, ry, cv2.INTER_LINEAR),
         sync_residual_ns=frame.sync_residual_ns,
         rectified=True,
         arrived_s=frame.arrived_s,

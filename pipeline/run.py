@@ -30,6 +30,7 @@ from pipeline.config import Config
 from pipeline.disparity import DisparityMatcher
 from pipeline.alerts import Alerter
 from pipeline.errors import ConfigError, OutputError, SourceError
+from pipeline.kernels import KERNELS
 from pipeline.offset import measure_offset
 from pipeline.overlap import SinkWriter, prefetch
 from pipeline.process import Stages, process
@@ -44,6 +45,7 @@ from pipeline.tracking import Tracker
 from pipeline.types import FrameResult, StereoFrame
 
 log = logging.getLogger(__name__)
+KERNEL_SAMPLE_EVERY = 20  # pairs between the kernel meter's samples (each reads /proc)
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,12 +107,16 @@ class Summary:
     done_cpu_s: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # process CPU time then
     ages_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # live: each result's age
     cameras: list[CameraStats] = field(default_factory=list)  # live: per stream
+    # with the kernel meter on (bench): (pairs done, process CPU s, kernel CPU ms so far) now and then
+    kernel_samples: list[tuple[int, float, dict[str, float]]] = field(default_factory=list)
 
     def add(self, result: FrameResult) -> None:
         """Count one processed pair; sink times arrive from the writing thread at the end."""
         self.processed += 1
         self.done_s.append(time.monotonic())
         self.done_cpu_s.append(time.process_time())
+        if KERNELS.enabled and self.processed % KERNEL_SAMPLE_EVERY == 0:
+            self.kernel_samples.append((self.processed, self.done_cpu_s[-1], KERNELS.snapshot()))
         self.people += len(result.people)
         self.ranged += sum(1 for p in result.people if p.observation.position_m is not None)
         self.alerts += sum(1 for e in result.events if e.kind == "enter")

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from pipeline.errors import SourceError
+from pipeline.kernels import KERNELS
 
 log = logging.getLogger(__name__)
 
@@ -122,7 +123,7 @@ class VideoSource(FrameSource):
         image: np.ndarray | None = self._first
         while True:
             if image is None:
-                ok, image = self._cap.read()
+                ok, image = KERNELS.timed("decode", self._cap.read)
                 if not ok or image is None:
                     image = None
                     if self._frame_count and index + self.skipped < self._frame_count and bad_run < _MAX_CONSECUTIVE_BAD_READS:
@@ -223,7 +224,7 @@ class ImageFolderSource(FrameSource):
 
     @staticmethod
     def _read(path: Path) -> np.ndarray | None:
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        image = KERNELS.timed("decode", cv2.imread, str(path), cv2.IMREAD_COLOR)
         return image
 
     def __iter__(self) -> Iterator[TimedFrame]:

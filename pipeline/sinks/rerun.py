@@ -38,6 +38,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from pipeline.errors import ConfigError, OutputError
+from pipeline.kernels import KERNELS
 from pipeline.sinks.colors import track_color
 from pipeline.sinks.names import (
     ENTITY_ALERT_BOXES,
@@ -364,7 +365,7 @@ class RerunSink:
         stream.log(ENTITY_IMAGE, rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
 
     def _jpeg(self, image_bgr: np.ndarray) -> bytes:
-        ok, buf = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        ok, buf = KERNELS.timed("jpeg", cv2.imencode, ".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         if not ok:
             raise OutputError(f"JPEG encoding failed for an image of shape {image_bgr.shape}")
         return buf.tobytes()
@@ -505,7 +506,7 @@ class RerunSink:
         stream.log(
             ENTITY_DISPARITY,
             rr.EncodedImage(
-                contents=self._jpeg(disparity_colormap(disparity_px, self.disparity_max_px)),
+                contents=self._jpeg(KERNELS.timed("colormap", disparity_colormap, disparity_px, self.disparity_max_px)),
                 media_type="image/jpeg",
             ),
         )

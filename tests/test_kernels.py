@@ -1,0 +1,72 @@
+"""The kernel meter: what `bench` divides a frame's CPU time by, measured inside the run."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.kernels import KERNELS, WORKERS, KernelMeter, worker_cpu_ms
+from pipeline.run import KERNEL_SAMPLE_EVERY, RunSpec, run
+from tests.sample_eval import SAMPLE
+
+
+def _spin(seconds: float) -> None:
+    end = time.thread_time() + seconds
+    while time.thread_time() < end:
+        pass
+
+
+def test_timed_adds_the_calling_threads_cpu_only_while_on() -> None:
+    meter = KernelMeter()
+    assert meter.timed("spin", _spin, 0.02) is None and "spin" not in meter.snapshot()
+    meter.enabled = True
+    meter.timed("spin", _spin, 0.05)
+    # time asleep is no CPU: a kernel waiting on nothing costs nothing
+    meter.timed("sleep", time.sleep, 0.05)
+    threads = [threading.Thread(target=meter.timed, args=("spin", _spin, 0.03)) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    ms = meter.snapshot()
+    assert 105 <= ms["spin"] <= 150, ms
+    assert ms["sleep"] < 5, ms
+
+
+def test_opencv_workers_are_counted_and_python_threads_are_not() -> None:
+    before = worker_cpu_ms()
+    python_spin = threading.Thread(target=_spin, args=(0.3,))
+    python_spin.start()
+    python_spin.join()
+    assert worker_cpu_ms() - before < 50  # a Python thread's own work is not a kernel's
+    if cv2.getNumThreads() < 2:
+        return
+    image = np.random.default_rng(0).integers(0, 255, (2000, 2000), np.uint8)
+    before = worker_cpu_ms()
+    for _ in range(30):
+        cv2.GaussianBlur(image, (31, 31), 0)  # large enough that OpenCV splits it over its workers
+    assert worker_cpu_ms() - before > 0
+
+
+def test_a_metered_run_samples_its_kernels_beside_its_cpu_time(tmp_path: Path) -> None:
+    KERNELS.enabled = True
+    try:
+        summary = run(RunSpec(left=str(SAMPLE / "left.mp4"), right=str(SAMPLE / "right.mp4"),
+                              calib=str(SAMPLE / "calib.yaml"), jsonl=tmp_path / "out.jsonl", rrd=tmp_path / "out.rrd",
+                              max_frames=3 * KERNEL_SAMPLE_EVERY))
+    finally:
+        KERNELS.enabled = False
+    samples = summary.kernel_samples
+    assert [n for n, _, _ in samples] == [KERNEL_SAMPLE_EVERY, 2 * KERNEL_SAMPLE_EVERY, 3 * KERNEL_SAMPLE_EVERY]
+    (n0, cpu0, k0), (n1, cpu1, k1) = samples[0], samples[-1]
+    spent = {name: k1[name] - k0.get(name, 0.0) for name in k1}
+    # every stage's kernels ran between the samples (the detector on every fifth pair)
+    for name in ("decode", "remap", "grey", "detect", "flow", "disparity", "jpeg", "colormap"):
+        assert spent[name] > 0, (name, spent)
+    assert spent[WORKERS] >= 0
+    # the kernels are part of the process's CPU time, not more than it
+    assert 0 < sum(spent.values()) < (cpu1 - cpu0) * 1e3
