@@ -50,24 +50,24 @@ class BoxFlow:
         band_prev, band = prev_grey[r0:r1], grey[r0:r1]
         moved, ok, _ = KERNELS.timed("flow", cv2.calcOpticalFlowPyrLK, band_prev, band, start, None, **self.lk)
         back, ok_back, _ = KERNELS.timed("flow", cv2.calcOpticalFlowPyrLK, band, band_prev, moved, None, **self.lk)
-        good = (ok.ravel() == 1) & (ok_back.ravel() == 1)
-        good &= np.linalg.norm((back - start).reshape(-1, 2), axis=1) <= _MAX_ROUND_TRIP_PX
         n = len(self._unit)
+        good = ((ok.ravel() == 1) & (ok_back.ravel() == 1)).reshape(-1, n)
+        good &= np.linalg.norm((back - start).reshape(-1, n, 2), axis=2) <= _MAX_ROUND_TRIP_PX
+        count = np.count_nonzero(good, axis=1)
+        # every box at once, its dropped points as NaN: medians of the points, then of their spread
+        p0, p1 = (np.where(good[..., None], pts.reshape(-1, n, 2), np.nan) for pts in (start, moved))
+        m0, m1 = _median_rows(p0, count), _median_rows(p1, count)
+        spread0 = _median_rows(np.linalg.norm(p0 - m0[:, None], axis=2), count)
+        spread1 = _median_rows(np.linalg.norm(p1 - m1[:, None], axis=2), count)
         out: list[Box | None] = []
-        for k, box in enumerate(boxes):
-            sel = good[k * n : (k + 1) * n]
-            if np.count_nonzero(sel) < _MIN_SURVIVING * n:
+        for k, (x1, y1, x2, y2) in enumerate(boxes):
+            if count[k] < _MIN_SURVIVING * n:
                 out.append(None)
                 continue
-            p0 = start[k * n : (k + 1) * n, 0][sel]
-            p1 = moved[k * n : (k + 1) * n, 0][sel]
-            spread0 = np.median(np.linalg.norm(p0 - np.median(p0, axis=0), axis=1))
-            spread1 = np.median(np.linalg.norm(p1 - np.median(p1, axis=0), axis=1))
-            scale = float(np.clip(spread1 / max(spread0, 1e-6), 1 - _MAX_SCALE_STEP, 1 + _MAX_SCALE_STEP))
-            x1, y1, x2, y2 = box
+            scale = float(np.clip(spread1[k] / max(spread0[k], 1e-6), 1 - _MAX_SCALE_STEP, 1 + _MAX_SCALE_STEP))
             # scale about the tracked points' centre, which sits on the body, not the box centre
-            ax, ay = np.median(p0, axis=0) + (0, r0)
-            cx, cy = np.median(p1, axis=0) + (0, r0)
+            ax, ay = m0[k] + (0, r0)
+            cx, cy = m1[k] + (0, r0)
             nx1, nx2 = cx + (x1 - ax) * scale, cx + (x2 - ax) * scale
             ny1, ny2 = cy + (y1 - ay) * scale, cy + (y2 - ay) * scale
             if nx2 <= 0 or ny2 <= 0 or nx1 >= w or ny1 >= h:
@@ -88,3 +88,15 @@ class BoxFlow:
     def _grid(self, box: Box) -> np.ndarray:
         x1, y1, x2, y2 = box
         return self._unit * np.array([x2 - x1, y2 - y1], np.float32) + np.array([x1, y1], np.float32)
+
+
+def _median_rows(a: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """np.median of each row's first axis (a: [rows, n] or [rows, n, 2]) over its non-NaN entries,
+    `count[i]` of them (NaN sorts last); rows without any give NaN. One sort for all boxes
+    instead of a median call per box and coordinate."""
+    s = np.sort(a, axis=1)
+    lo, hi = np.maximum(count - 1, 0) // 2, count // 2
+    rows = np.arange(a.shape[0])
+    out = (s[rows, lo] + s[rows, np.minimum(hi, a.shape[1] - 1)]) / 2
+    out[count == 0] = np.nan
+    return out
