@@ -29,6 +29,7 @@ import logging
 import math
 import re
 import socket
+import time
 from pathlib import Path
 from urllib.parse import quote
 
@@ -82,6 +83,7 @@ BOX_RADIUS_PX = 1.5
 # timestamps at or after this are wall-clock (Unix epoch, after 2001-09-09); earlier ones are
 # durations since the start of the video
 _EPOCH_THRESHOLD_NS = 1_000_000_000_000_000_000
+SCALARS_MAX_AGE_S = 0.25
 
 
 def track_entity(track_id: int, kind: str) -> str:
@@ -123,6 +125,37 @@ def _metres(distance_m: float | None) -> str:
 
 def _rgba(track_id: int | None, alpha: int = 255) -> tuple[int, int, int, int]:
     return (*track_color(track_id), alpha)
+
+
+class _ScalarColumns:
+    """Scalar samples buffered per entity and sent as columns: one `send_columns` per entity every
+    few frames instead of one `log` call per value (a frame has twenty: stage times, distances,
+    sync), which was a fifth of the sink's time. Sent at least every `SCALARS_MAX_AGE_S`, so a live
+    viewer's plots trail its image by no more than that."""
+
+    def __init__(self) -> None:
+        self._rows: dict[str, tuple[list[int], list[int], list[float]]] = {}
+        self._since: float | None = None  # when the oldest buffered sample came
+
+    def add(self, entity: str, index: int, t_ns: int, value: float) -> None:
+        frames, times, values = self._rows.setdefault(entity, ([], [], []))
+        frames.append(index)
+        times.append(t_ns)
+        values.append(value)
+        if self._since is None:
+            self._since = time.monotonic()
+
+    def due(self) -> bool:
+        return self._since is not None and time.monotonic() - self._since >= SCALARS_MAX_AGE_S
+
+    def send(self, stream: rr.RecordingStream, video_is_timestamp: bool) -> None:
+        for entity, (frames, times, values) in self._rows.items():
+            video = (rr.TimeColumn(TIMELINE_VIDEO, timestamp=np.array(times, "datetime64[ns]")) if video_is_timestamp
+                     else rr.TimeColumn(TIMELINE_VIDEO, duration=np.array(times, "timedelta64[ns]")))
+            stream.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE_FRAME, sequence=frames), video],
+                                columns=rr.Scalars.columns(scalars=values))
+        self._rows.clear()
+        self._since = None
 
 
 class RerunSink:
@@ -203,6 +236,7 @@ class RerunSink:
         self._tracks_styled: set[int] = set()
         self._stages_styled: set[str] = set()
         self._video_is_timestamp: bool | None = None
+        self._scalars = _ScalarColumns()
         self._entered = False
 
         self._stream: rr.RecordingStream | None = None
@@ -273,6 +307,7 @@ class RerunSink:
         if stream is None:
             return
         try:
+            self._scalars.send(stream, bool(self._video_is_timestamp))
             stream.flush()
         except RuntimeError as e:
             raise OutputError(f"rerun sink could not flush its outputs (file {self.path}): {e}") from e
@@ -332,12 +367,12 @@ class RerunSink:
         self._log_distances(stream, result)
         if result.index % self.depth_every == 0:
             self._log_depth(stream, result.disparity.values_px)
-        stream.log(ENTITY_SYNC, rr.Scalars([result.sync_ms]))
+        self._scalar(ENTITY_SYNC, result, result.sync_ms)
         if result.age_ms is not None:  # live input: how old the pair was when its result came out
             if "age" not in self._stages_styled:
                 self._stages_styled.add("age")
                 stream.log(ENTITY_LATENCY, rr.SeriesLines(names=["age of the pair (ms)"], colors=[(230, 60, 60)]), static=True)
-            stream.log(ENTITY_LATENCY, rr.Scalars([result.age_ms]))
+            self._scalar(ENTITY_LATENCY, result, result.age_ms)
         self._log_alerts(stream, result)
         for stage, ms in result.timings_ms.items():
             entity = f"{ENTITY_TIMING}/{rr.escape_entity_path_part(stage)}"
@@ -346,7 +381,12 @@ class RerunSink:
                 # rerun's automatic colours are often alike; borrow the palette, by first appearance
                 color = track_color(len(self._stages_styled))
                 stream.log(entity, rr.SeriesLines(names=[f"{stage} (ms)"], colors=[color]), static=True)
-            stream.log(entity, rr.Scalars([float(ms)]))
+            self._scalar(entity, result, float(ms))
+        if self._scalars.due():
+            self._scalars.send(stream, bool(self._video_is_timestamp))
+
+    def _scalar(self, entity: str, result: FrameResult, value: float) -> None:
+        self._scalars.add(entity, result.index, int(result.timestamp_ns), value)
 
     def _set_time(self, stream: rr.RecordingStream, result: FrameResult) -> None:
         stream.set_time(TIMELINE_FRAME, sequence=result.index)
@@ -427,13 +467,13 @@ class RerunSink:
     def _log_distances(self, stream: rr.RecordingStream, result: FrameResult) -> None:
         for track in result.tracks:
             self._style_track(stream, track.track_id)
-            stream.log(track_entity(track.track_id, "smoothed"), rr.Scalars([track.distance_m]))
+            self._scalar(track_entity(track.track_id, "smoothed"), result, track.distance_m)
         for person in result.people:
             track, raw = person.track, person.observation.distance_m
             if track is None or raw is None:
                 continue
             self._style_track(stream, track.track_id)
-            stream.log(track_entity(track.track_id, "raw"), rr.Scalars([raw]))
+            self._scalar(track_entity(track.track_id, "raw"), result, raw)
 
     def _style_track(self, stream: rr.RecordingStream, track_id: int) -> None:
         if track_id in self._tracks_styled:
@@ -461,7 +501,7 @@ class RerunSink:
                 self._alerting.discard(event.track_id)
         if self.alert_distance_m is None:
             return
-        stream.log(ENTITY_ALERT_THRESHOLD, rr.Scalars([self.alert_distance_m]))
+        self._scalar(ENTITY_ALERT_THRESHOLD, result, self.alert_distance_m)
         # drawn over the people's own boxes and points; empty batches clear them when the alert ends
         alerting = [t for t in result.tracks if t.track_id in self._alerting]
         labels = [f"ALERT id {t.track_id} · {_metres(t.distance_m)}" for t in alerting]
