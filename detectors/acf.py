@@ -245,20 +245,18 @@ def conv_tri(image: np.ndarray, r: float) -> np.ndarray:
     return cv2.sepFilter2D(image, cv2.CV_32F, k, k, borderType=cv2.BORDER_REFLECT)
 
 
-_DX = np.array([-0.5, 0.0, 0.5], np.float32)
-_ONE = np.array([1.0], np.float32)
-
-
 def _diff(plane: np.ndarray, axis: int) -> np.ndarray:
-    """gradientMex's grad1: central difference / 2 inside, full one-sided difference on the border."""
+    """gradientMex's grad1: central difference / 2 inside, full one-sided difference on the border.
+    (One addWeighted of two shifted views: a third of a separable filter's time.)"""
+    g = np.empty_like(plane)
     if axis == 1:
-        g = cv2.sepFilter2D(plane, cv2.CV_32F, _DX, _ONE, borderType=cv2.BORDER_REPLICATE)
-        g[:, 0] *= 2.0  # the replicated border halves the one-sided difference
-        g[:, -1] *= 2.0
+        cv2.addWeighted(plane[:, 2:], 0.5, plane[:, :-2], -0.5, 0.0, dst=g[:, 1:-1])
+        g[:, 0] = plane[:, 1] - plane[:, 0]
+        g[:, -1] = plane[:, -1] - plane[:, -2]
     else:
-        g = cv2.sepFilter2D(plane, cv2.CV_32F, _ONE, _DX, borderType=cv2.BORDER_REPLICATE)
-        g[0] *= 2.0
-        g[-1] *= 2.0
+        cv2.addWeighted(plane[2:], 0.5, plane[:-2], -0.5, 0.0, dst=g[1:-1])
+        g[0] = plane[1] - plane[0]
+        g[-1] = plane[-1] - plane[-2]
     return g
 
 
@@ -302,21 +300,17 @@ def gradient_histograms(mag: np.ndarray, o: np.ndarray, model: AcfModel) -> list
     hb, wb = h // b, w // b
     mag, o = mag[: hb * b, : wb * b], o[: hb * b, : wb * b]
     if model.soft_bin >= 0:
-        o0f = np.floor(o)
-        frac = cv2.subtract(o, o0f)
-        o0 = o0f.astype(np.uint8)
-        o0[o0 >= n] = 0
-        m1 = cv2.multiply(mag, frac)
+        o0 = o.astype(np.uint8)  # floor, as o >= 0
+        m1 = cv2.multiply(mag, np.subtract(o, o0, dtype=np.float32))
         m0 = cv2.subtract(mag, m1)
     else:
         o0 = (o + 0.5).astype(np.uint8)
-        o0[o0 >= n] = 0
         m0, m1 = mag, None
     masks = [cv2.compare(o0, k, cv2.CMP_EQ) for k in range(n)]
+    cv2.bitwise_or(masks[0], cv2.compare(o0, n, cv2.CMP_EQ), dst=masks[0])  # bin n is bin 0 again
     planes = []
     for k in range(n):
-        plane = np.zeros((hb * b, wb * b), np.float32)
-        cv2.copyTo(m0, masks[k], plane)
+        plane = cv2.bitwise_and(m0, m0, mask=masks[k])  # m0 where the bin is k, 0 elsewhere
         if m1 is not None:  # the weight towards the next bin up lands here from bin k - 1
             cv2.add(plane, m1, dst=plane, mask=masks[k - 1])
         if model.soft_bin % 2 == 0 or b == 1:
