@@ -11,6 +11,7 @@ import numpy as np
 
 from pipeline.config import DisparityConfig
 from pipeline.kernels import KERNELS
+from pipeline.ranging import median
 from pipeline.types import Disparity, StereoRig
 
 _SGBM_MODES = {
@@ -69,8 +70,8 @@ def _settled(values: np.ndarray, low: int, span: int) -> bool:
     valid = centre[~np.isnan(centre)]
     if valid.size < 0.2 * max(1, centre.size):
         return False
-    median = float(np.median(valid))
-    return low + 1 <= median <= low + span - 2
+    middle = median(valid)
+    return low + 1 <= middle <= low + span - 2
 
 
 class DisparityMatcher:

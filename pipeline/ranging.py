@@ -40,6 +40,15 @@ def _central(box: tuple[float, float, float, float], shrink: float, shape: tuple
     return slice(r0, r1), slice(c0, c1)
 
 
+def median(values: np.ndarray) -> float:
+    """np.median of a non-empty 1-D array, without its ~15 us of generic machinery (called per box)."""
+    k = values.size // 2
+    if values.size % 2:
+        return float(np.partition(values, k)[k])
+    part = np.partition(values, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2)
+
+
 def box_disparity(box: tuple[float, float, float, float], disparity: Disparity, config: RangingConfig) -> float | None:
     """The box's disparity by `config.statistic` (before refinement), None if too few valid pixels."""
     rows, cols = _central(box, config.shrink, disparity.values_px.shape)
@@ -49,7 +58,7 @@ def box_disparity(box: tuple[float, float, float, float], disparity: Disparity, 
         return None
     statistic = config.statistic
     if statistic in ("median", "refined"):
-        return float(np.median(values))
+        return median(values)
     if statistic == "mean":
         return float(values.mean())
     if statistic == "percentile":
@@ -91,12 +100,13 @@ def refine_disparity(
     ys = (ys + rows.start - r0).astype(np.float32)
     xs = (xs + cols.start - c0).astype(np.float32)
     left_zm = left - left.mean()
+    sy = ys.reshape(1, -1)
+    x_lo, x_hi = xs.min(), xs.max()
     d = d0
     for _ in range(_REFINE_STEPS):
-        sx = (xs - d).reshape(1, -1)
-        if sx.min() < 0 or sx.max() > right_f.shape[1] - 1:
+        if x_lo - np.float32(d) < 0 or x_hi - np.float32(d) > right_f.shape[1] - 1:
             return d0
-        sy = ys.reshape(1, -1)
+        sx = (xs - d).reshape(1, -1)
         sampled = cv2.remap(image_and_grad, sx, sy, cv2.INTER_LINEAR).reshape(-1, 2)
         r, g = sampled[:, 0], sampled[:, 1]
         e = left_zm - (r - r.mean())

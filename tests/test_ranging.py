@@ -10,7 +10,7 @@ import pytest
 
 from pipeline.config import DisparityConfig, RangingConfig
 from pipeline.disparity import DisparityMatcher, disparity_range
-from pipeline.ranging import locate
+from pipeline.ranging import locate, median
 from pipeline.types import Detection, Disparity, StereoRig
 from tests.synthetic import render_scene
 
@@ -133,3 +133,11 @@ def test_boxes_of_implausible_body_height_are_dropped() -> None:
     child = Detection((100.0, 200.0, 110.0, 214.0), 1.0)  # 14 px at 40 m: 0.8 m
     obs = locate([person, pole, child], Disparity(values), RIG, RangingConfig())
     assert [o.detection for o in obs] == [person, child]
+
+
+def test_median_is_numpys_for_odd_and_even_counts() -> None:
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 4, 17, 256, 1001):
+        values = rng.normal(size=n).astype(np.float32)
+        assert median(values) == float(np.median(values))
+    assert median(np.array([4.0, 1.0, 3.0, 2.0], np.float32)) == 2.5
