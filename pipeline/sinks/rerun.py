@@ -426,12 +426,13 @@ class RerunSink:
                 labels.append(f"id {track.track_id} · {_metres(track.distance_m)}")
                 colors.append(_rgba(track.track_id, COASTING_ALPHA))
         xyxy = np.asarray(boxes, np.float32).reshape(-1, 4)
-        # an empty batch clears last frame's boxes (rerun shows the latest value otherwise)
+        # an empty batch clears last frame's boxes (rerun shows the latest value otherwise);
+        # centres and half sizes are rerun's own form (its XYXY conversion is Python, per call)
         stream.log(
             ENTITY_BOXES,
             rr.Boxes2D(
-                array=xyxy,
-                array_format=rr.Box2DFormat.XYXY,
+                centers=(xyxy[:, :2] + xyxy[:, 2:]) / 2,
+                half_sizes=(xyxy[:, 2:] - xyxy[:, :2]) / 2,
                 labels=labels,
                 colors=colors,
                 radii=BOX_RADIUS_PX,
