@@ -82,9 +82,13 @@ def prepare(left: str, right: str, calib_path: str, size: tuple[int, int], loops
 
 
 def bench_one(left: str, right: str, calib: str, config: Config, work: str) -> dict[str, Any]:
-    """Run the pipeline with every output and the kernel meter on; in a fresh process."""
+    """Run the pipeline with every output and the kernel meter on; in a fresh process, set up as the
+    CLI sets up its own (the allocator first, before the run's threads)."""
     from pipeline.kernels import KERNELS
+    from pipeline.malloc import few_malloc_arenas
     from pipeline.run import KERNEL_SAMPLE_EVERY, RunSpec, run
+
+    few_malloc_arenas()
 
     outdir = Path(work)
     spec = RunSpec(left=left, right=right, calib=calib, config=config, rrd=outdir / "bench.rrd",

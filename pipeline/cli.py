@@ -7,7 +7,6 @@ and exit 2; an interrupted run exits 130 after closing its outputs.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import dataclasses
 import logging
 import os
@@ -16,6 +15,7 @@ from pathlib import Path
 
 from pipeline.config import AlertConfig, Config, PairingConfig, load_config, override, parse_size
 from pipeline.errors import ConfigError, StereoDistanceError
+from pipeline.malloc import few_malloc_arenas
 
 EXIT_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -374,22 +374,8 @@ def _quiet_decoders(verbose: bool) -> None:
         os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
 
 
-def _few_malloc_arenas() -> None:
-    """glibc gives threads that allocate at once arenas of their own; frames allocated by the
-    reading threads and freed by the writing one then fragment them, and a long run's memory creeps
-    up (a looped sample: +9 % over 7 minutes; flat with two arenas, one per core of a two-core laptop).
-    Called before any thread starts; MALLOC_ARENA_MAX in the environment wins."""
-    if "MALLOC_ARENA_MAX" in os.environ:
-        return
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:  # not glibc: its own allocator, nothing to tune
-        return
-    libc.mallopt(-8, 2)  # M_ARENA_MAX
-
-
 def main(argv: list[str] | None = None) -> int:
-    _few_malloc_arenas()
+    few_malloc_arenas()
     parser = build_parser()
     args = parser.parse_args(argv)
     _quiet_decoders(args.verbose)
