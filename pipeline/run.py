@@ -348,6 +348,9 @@ def run(spec: RunSpec) -> Summary:
             detect_every=cfg.detector.cadence,
             # the viewer shows depth on these frames; nothing else needs a dense map
             dense_every=cfg.output.depth_every if (spec.rrd or spec.viewers) else 0,
+            # a recording's next detector pair is already read: detect it on the side meanwhile (live
+            # input has no next pair yet, and waiting for one would only add latency)
+            detect_ahead=0 if spec.live else cfg.detector.cadence,
         )
         sinks = _open_sinks(spec, rig, stack)
         if spec.live:

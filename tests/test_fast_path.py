@@ -78,3 +78,47 @@ def test_committed_benchmark_figures_are_complete() -> None:
         assert {"detect", "flow", "disparity", "range", "track", "sink.jsonl", "sink.mcap", "sink.rerun"} <= set(r["stage_ms"])
         assert {"decode", "remap", "detect", "flow", "disparity", "jpeg"} <= set(r["kernel_ms"])
     assert figures["config"]["disparity"]["region"] == "boxes"
+
+
+def test_detecting_ahead_on_its_own_thread_gives_the_inline_results() -> None:
+    """`detect_ahead`: the detector runs on another thread, pairs ahead of the rest, and every
+    result is what the inline pipeline gives (ACF on the sample, a detector frame every fifth)."""
+    import threading
+
+    import detectors
+    from pipeline.calibration import load_calibration
+    from pipeline.config import RangingConfig, TrackingConfig
+    from pipeline.disparity import DisparityMatcher
+    from pipeline.process import Stages, process
+    from pipeline.rectify import Rectifier
+    from pipeline.sources import open_source
+    from pipeline.sync import TimestampPairer
+    from pipeline.tracking import Tracker
+
+    calib = load_calibration(SAMPLE / "calib.yaml")
+    acf = detectors.create("acf", min_height_px=61)
+    threads: list[str] = []
+
+    def detector(image: np.ndarray, *, frame_index: int = -1) -> list:
+        threads.append(threading.current_thread().name)
+        return acf(image, frame_index=frame_index)
+
+    def results(ahead: int) -> list:
+        rect = Rectifier(calib, calib.size)
+        stages = Stages(rect, DisparityMatcher(rect.rig, DisparityConfig()), detector, RangingConfig(),
+                        Tracker(rect.rig, TrackingConfig()), DisparityConfig(), detect_every=5, detect_ahead=ahead)
+        with open_source(SAMPLE / "left.mp4") as left, open_source(SAMPLE / "right.mp4") as right:
+            return [r for _, r in zip(range(23), process(TimestampPairer(0, 50_000_000)(left, right), stages))]
+
+    inline = results(0)
+    assert threads == ["MainThread"] * 5
+    threads.clear()
+    ahead = results(5)
+    # (a sixth call may have started on pair 25, read ahead before the consumer stopped at 23)
+    assert len(threads) in (5, 6) and all(name.startswith("detect") for name in threads)
+    assert [r.index for r in ahead] == [r.index for r in inline] == list(range(23))
+    for a, b in zip(ahead, inline):
+        assert [(p.observation.detection.xyxy_px, p.observation.position_m) for p in a.people] == \
+               [(p.observation.detection.xyxy_px, p.observation.position_m) for p in b.people]
+        assert [(t.track_id, t.position_m) for t in a.tracks] == [(t.track_id, t.position_m) for t in b.tracks]
+    assert sum(len(r.people) for r in ahead) > 40
