@@ -96,7 +96,6 @@ def refine_disparity(
     r0, r1 = max(0, rows.start - 1), min(right_grey.shape[0], rows.stop + 1)
     right_f = right_grey[r0:r1, c0:c1].astype(np.float32)
     grad = cv2.Sobel(right_f, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
-    image_and_grad = cv2.merge([right_f, grad])  # one remap a step samples both
     ys = (ys + rows.start - r0).astype(np.float32)
     xs = (xs + cols.start - c0).astype(np.float32)
     left_zm = left - left.mean()
@@ -107,8 +106,10 @@ def refine_disparity(
         if x_lo - np.float32(d) < 0 or x_hi - np.float32(d) > right_f.shape[1] - 1:
             return d0
         sx = (xs - d).reshape(1, -1)
-        sampled = cv2.remap(image_and_grad, sx, sy, cv2.INTER_LINEAR).reshape(-1, 2)
-        r, g = sampled[:, 0], sampled[:, 1]
+        # two one-channel remaps: a merged two-channel one samples differently (0.126 % median
+        # error on the sample instead of 0.120 %)
+        r = cv2.remap(right_f, sx, sy, cv2.INTER_LINEAR).ravel()
+        g = cv2.remap(grad, sx, sy, cv2.INTER_LINEAR).ravel()
         e = left_zm - (r - r.mean())
         gg = float(np.dot(g, g))
         if gg < 1e-6 * g.size:
