@@ -828,14 +828,24 @@ class AcfDetector:
     One detector per thread: it keeps its feature buffer between calls. `threads` > 1 (None: as
     many as OpenCV uses) computes pyramid octaves side by side: faster on an idle machine, but
     each octave's scratch is alive at once (+35 MB at 720p); in the pipeline the reading and
-    writing threads already use the second core, so one is the default."""
+    writing threads already use the second core, so one is the default.
+
+    `scales_per_octave` (the toolbox's acfModify nPerOct; the models say 8) trades recall for time,
+    with real channels still computed once an octave: on the bundled sample 4 found 91.3 % of the
+    people instead of 93.0 % (median distance error 0.125 % instead of 0.120 %) in 80-85 % of the
+    run's CPU time."""
 
     def __init__(self, model: str = "caltech", min_height_px: float | None = None,
                  max_height_px: float | None = None, models_dir: str | Path | None = None,
-                 threads: int | None = 1, box_voting: bool = True) -> None:
+                 threads: int | None = 1, box_voting: bool = True, scales_per_octave: int | None = None) -> None:
         if model not in MODEL_NAMES:
             raise DetectorError(f"acf: unknown model {model!r}; available: {', '.join(MODEL_NAMES)}")
         self.model = load_model(model, Path(models_dir) if models_dir else MODELS_DIR)
+        if scales_per_octave is not None:
+            if isinstance(scales_per_octave, bool) or not float(scales_per_octave).is_integer() or not 1 <= scales_per_octave <= 16:
+                raise DetectorError(f"acf: scales_per_octave: expected a whole number 1..16, got {scales_per_octave!r}")
+            k = int(scales_per_octave)
+            self.model = dataclasses.replace(self.model, n_per_oct=k, n_approx=k - 1)
         trained_h = self.model.model_ds_px[0]
         if min_height_px is not None and not (min_height_px > 0):
             raise DetectorError(f"acf: expected min_height_px > 0, got {min_height_px}")
@@ -880,10 +890,10 @@ def _create(model: str | None, options: dict[str, Any]) -> Any:
     if model is None:  # `acf`: the model suited to the smallest person wanted
         min_h = DEFAULT_MIN_HEIGHT_PX if min_h is None else min_h
         model = "caltech" if min_h < CALTECH_BELOW_PX else "inria"
-    unknown = set(rest) - {"models_dir", "threads", "box_voting"}
+    unknown = set(rest) - {"models_dir", "threads", "box_voting", "scales_per_octave"}
     if unknown:
-        raise DetectorError(f"acf: unknown options {', '.join(sorted(unknown))}; "
-                            f"expected {', '.join(SharedOptions.names())}, box_voting, threads, models_dir")
+        raise DetectorError(f"acf: unknown options {', '.join(sorted(unknown))}; expected "
+                            f"{', '.join(SharedOptions.names())}, box_voting, threads, scales_per_octave, models_dir")
     voting = rest.get("box_voting", True)
     if isinstance(voting, str):
         if voting.lower() not in ("true", "false", "1", "0", "yes", "no"):
@@ -892,8 +902,14 @@ def _create(model: str | None, options: dict[str, Any]) -> Any:
     threads = rest.get("threads")
     if threads is not None and (isinstance(threads, bool) or not float(threads).is_integer() or int(threads) < 1):
         raise DetectorError(f"acf: threads: expected a whole number >= 1, got {threads!r}")
+    per_octave = rest.get("scales_per_octave")
+    if isinstance(per_octave, str):
+        try:
+            per_octave = float(per_octave)
+        except ValueError:
+            raise DetectorError(f"acf: scales_per_octave: expected a whole number 1..16, got {per_octave!r}") from None
     detector = AcfDetector(model, min_h, shared.max_height_px, rest.get("models_dir"),
-                           1 if threads is None else int(threads), bool(voting))
+                           1 if threads is None else int(threads), bool(voting), per_octave)
     if shared.score_threshold is None:
         shared = dataclasses.replace(shared, score_threshold=DEFAULT_SCORE_THRESHOLD)
     return wrap(detector, shared, native=("min_height_px", "max_height_px"))

@@ -211,7 +211,9 @@ def test_registry_picks_the_model_and_checks_options() -> None:
     assert detectors.create("acf-caltech").detector.model.name == "caltech"
     assert detectors.create("acf-inria", max_height_px=300, box_voting="false").detector.box_voting is False
     for bad, message in (({"colour": 1}, "unknown options colour"), ({"threads": 0}, "threads"),
-                         ({"box_voting": "maybe"}, "box_voting"), ({"min_height_px": 80, "max_height_px": 60}, "min_height_px")):
+                         ({"box_voting": "maybe"}, "box_voting"), ({"min_height_px": 80, "max_height_px": 60}, "min_height_px"),
+                         ({"scales_per_octave": 0}, "scales_per_octave"), ({"scales_per_octave": "2.5"}, "scales_per_octave"),
+                         ({"scales_per_octave": "many"}, "scales_per_octave")):
         with pytest.raises(DetectorError, match=message):
             detectors.create("acf", **bad)
     with pytest.raises(DetectorError, match="unknown model"):
@@ -231,6 +233,17 @@ def test_finds_the_people_on_the_sample(sample_images: list[np.ndarray]) -> None
                 required += 1
                 found += any(iou(b, t.xyxy_px) >= 0.5 for b in boxes)
     assert required >= 10 and found / required >= 0.8
+    # half the scales an octave: half the pyramid levels, the people still found
+    coarse = detectors.create("acf", scales_per_octave="4")
+    fine_levels = len(acf.pyramid(sample_images[1], det.detector.model, det.detector.n_oct_up).levels)
+    coarse_levels = len(acf.pyramid(sample_images[1], coarse.detector.model, coarse.detector.n_oct_up).levels)
+    assert coarse.detector.model.n_approx == 3 and abs(2 * coarse_levels - fine_levels) <= 2
+    coarse_found = 0
+    for frame in frames:
+        boxes = [d.xyxy_px for d in coarse(frame.image)]
+        coarse_found += sum(any(iou(b, t.xyxy_px) >= 0.5 for b in boxes) for t in frame.truth if not t.ignore)
+    print(f"acf found {found} of {required}; with 4 scales an octave {coarse_found}")
+    assert coarse_found / required >= 0.7
     # two threads or one: the same boxes
     one, two = detectors.create("acf", threads=1), detectors.create("acf", threads=2)
     assert [d.xyxy_px for d in one(sample_images[1])] == [d.xyxy_px for d in two(sample_images[1])]
