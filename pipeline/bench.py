@@ -23,8 +23,10 @@ import numpy as np
 from pipeline.calibration import Calibration, load_calibration, write_calibration
 from pipeline.config import Config
 from pipeline.errors import ConfigError
+from pipeline.kernels import NATIVE
 
 SIZES = ((1280, 720), (640, 360))
+SINK_LIBRARIES = ("rerun", "mcap", NATIVE)  # the kernel meter's names for the sinks' libraries' time
 
 
 def _scale_frame(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -117,11 +119,15 @@ def bench_one(left: str, right: str, calib: str, config: Config, work: str) -> d
     # same stretch of the same run.
     first, last = min(samples[:-1], key=lambda s: abs(s[0] - summary.processed // 2)), samples[-1]
     frames = last[0] - first[0]
-    kernels = {k: (v - first[2].get(k, 0.0)) / frames for k, v in last[2].items()}
-    figures["kernel_ms"] = kernels
-    figures["kernel_ms_total"] = sum(kernels.values())
-    figures["cpu_ms_per_frame"] = (last[1] - first[1]) * 1e3 / frames
-    figures["overhead_fraction"] = 1.0 - figures["kernel_ms_total"] / figures["cpu_ms_per_frame"]
+    spent = {k: (v - first[2].get(k, 0.0)) / frames for k, v in last[2].items()}
+    figures["kernel_ms"] = {k: v for k, v in spent.items() if k not in SINK_LIBRARIES}
+    figures["library_ms"] = {k: v for k, v in spent.items() if k in SINK_LIBRARIES}
+    figures["kernel_ms_total"] = sum(figures["kernel_ms"].values())
+    figures["library_ms_total"] = sum(figures["library_ms"].values())
+    cpu = figures["cpu_ms_per_frame"] = (last[1] - first[1]) * 1e3 / frames
+    # our own code: what is left of the CPU time when the kernels and the sinks' libraries are taken out
+    figures["overhead_fraction"] = 1.0 - (figures["kernel_ms_total"] + figures["library_ms_total"]) / cpu
+    figures["beyond_kernels_fraction"] = 1.0 - figures["kernel_ms_total"] / cpu
     return figures
 
 
@@ -146,7 +152,9 @@ def report(results: dict[str, Any]) -> list[str]:
         lines.append("  pipeline ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["stage_ms"].items()))
         lines.append("  kernels in the run, CPU ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["kernel_ms"].items())
                      + f" (total {r['kernel_ms_total']:.1f})")
-        lines.append(f"  CPU per frame {r['cpu_ms_per_frame']:.1f} ms, of which beyond the kernels (our own code and the sinks' libraries): "
-                     f"{100 * r['overhead_fraction']:.1f} %")
+        lines.append("  sinks' libraries, CPU ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["library_ms"].items())
+                     + f" (total {r['library_ms_total']:.1f})")
+        lines.append(f"  CPU per frame {r['cpu_ms_per_frame']:.1f} ms: our own code {100 * r['overhead_fraction']:.1f} %, "
+                     f"with the sinks' libraries {100 * r['beyond_kernels_fraction']:.1f} % beyond the kernels")
     return lines
 

@@ -1,15 +1,16 @@
-"""CPU time inside the library kernels the pipeline calls (OpenCV, the detector), measured in the run.
+"""CPU time inside the libraries the pipeline calls, measured in the run: OpenCV's kernels (and the
+detector), and the sinks' writers (the rerun SDK, the mcap writer).
 
-`bench` divides a frame's CPU time into these kernels and everything else (our own code, and the
-sinks' libraries), so both must come from the same run on the same machine state: replaying the
-kernels afterwards put the machine's minute-to-minute changes into the ratio. Off unless switched
-on (`KERNELS.enabled = True`), when `timed` costs one attribute test; like a profiler, the meter is
-one per process, because the calls it times sit in every stage, the sources and the sinks.
+`bench` divides a frame's CPU time into these and everything else, our own code, so both must
+come from the same run on the same machine state: replaying the kernels afterwards put the
+machine's minute-to-minute changes into the ratio. Off unless switched on (`KERNELS.enabled =
+True`), when `timed` costs one attribute test; like a profiler, the meter is one per process,
+because the calls it times sit in every stage, the sources and the sinks.
 
-A kernel's CPU is the calling thread's (`time.thread_time`) plus the work OpenCV hands to its own
-worker threads, which run nothing but kernels: those are the process's threads that Python did
-not start and that carry the process's name, and FFmpeg's decoding threads (rerun's native threads
-name themselves too, and count as the sinks').
+A call's CPU is the calling thread's (`time.thread_time`). Native threads count whole: OpenCV's
+workers (threads Python did not start that carry the process's name) and FFmpeg's decoding
+threads ("av:…") under `WORKERS`, with the kernels; the threads other libraries name for
+themselves (rerun's batcher, writer and runtime) under `NATIVE`, with the sinks' libraries.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from typing import Any, TypeVar
 
 R = TypeVar("R")
 WORKERS = "worker threads"
+NATIVE = "native library threads"
 
 
 class KernelMeter:
@@ -45,35 +47,39 @@ class KernelMeter:
                 self._ms[name] = self._ms.get(name, 0.0) + ms
 
     def snapshot(self) -> dict[str, float]:
-        """Cumulative CPU ms per kernel so far, OpenCV's worker threads under `WORKERS`."""
+        """Cumulative CPU ms per name so far, native threads under `WORKERS` and `NATIVE`."""
         with self._lock:
             out = dict(self._ms)
-        out[WORKERS] = worker_cpu_ms()
+        out[WORKERS], out[NATIVE] = native_cpu_ms()
         return out
 
 
-def worker_cpu_ms() -> float:
-    """CPU ms of OpenCV's worker threads (those Python did not start, or started for a detector's own
-    pool, that carry the process's name) and FFmpeg's ("av:…"). 0 where /proc is missing."""
+def native_cpu_ms() -> tuple[float, float]:
+    """CPU ms of (OpenCV's and FFmpeg's workers, other native threads): the process's threads that
+    Python did not start (or started for a detector's own pool, "acf…"), told apart by name: OpenCV's
+    carry the process's, FFmpeg's "av:…", the rest their library's. Zeros where /proc is missing."""
     python = {t.native_id for t in threading.enumerate() if not t.name.startswith("acf")}
     try:
         own = _read("/proc/self/comm")
         tids = os.listdir("/proc/self/task")
     except OSError:
-        return 0.0
-    ticks = 0
+        return 0.0, 0.0
+    workers = others = 0
     for tid in tids:
         if int(tid) in python:
             continue
         try:
             name = _read(f"/proc/self/task/{tid}/comm")
-            if name != own and not name.startswith("av:"):  # FFmpeg names its decoding threads
-                continue
             fields = _read(f"/proc/self/task/{tid}/stat").rsplit(")", 1)[1].split()
         except OSError:  # the thread ended meanwhile
             continue
-        ticks += int(fields[11]) + int(fields[12])  # utime, stime
-    return ticks * 1e3 / os.sysconf("SC_CLK_TCK")
+        ticks = int(fields[11]) + int(fields[12])  # utime, stime
+        if name == own or name.startswith("av:"):
+            workers += ticks
+        else:
+            others += ticks
+    tick_ms = 1e3 / os.sysconf("SC_CLK_TCK")
+    return workers * tick_ms, others * tick_ms
 
 
 def _read(path: str) -> str:

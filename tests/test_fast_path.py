@@ -77,6 +77,7 @@ def test_committed_benchmark_figures_are_complete() -> None:
         assert r["frames"] > 100 and r["fps_steady"] > 0 and r["peak_rss_mb"] > 0
         assert {"detect", "flow", "disparity", "range", "track", "sink.jsonl", "sink.mcap", "sink.rerun"} <= set(r["stage_ms"])
         assert {"decode", "remap", "detect", "flow", "disparity", "jpeg"} <= set(r["kernel_ms"])
+        assert {"rerun", "mcap"} <= set(r["library_ms"]) and 0 < r["overhead_fraction"] < r["beyond_kernels_fraction"] < 1
     assert figures["config"]["disparity"]["region"] == "boxes"
 
 

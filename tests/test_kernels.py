@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.kernels import KERNELS, WORKERS, KernelMeter, worker_cpu_ms
+from pipeline.kernels import KERNELS, NATIVE, WORKERS, KernelMeter, native_cpu_ms
 from pipeline.run import KERNEL_SAMPLE_EVERY, RunSpec, run
 from tests.sample_eval import SAMPLE
 
@@ -38,18 +38,18 @@ def test_timed_adds_the_calling_threads_cpu_only_while_on() -> None:
 
 
 def test_opencv_workers_are_counted_and_python_threads_are_not() -> None:
-    before = worker_cpu_ms()
+    before = native_cpu_ms()[0]
     python_spin = threading.Thread(target=_spin, args=(0.3,))
     python_spin.start()
     python_spin.join()
-    assert worker_cpu_ms() - before < 50  # a Python thread's own work is not a kernel's
+    assert native_cpu_ms()[0] - before < 50  # a Python thread's own work is not a kernel's
     if cv2.getNumThreads() < 2:
         return
     image = np.random.default_rng(0).integers(0, 255, (2000, 2000), np.uint8)
-    before = worker_cpu_ms()
+    before = native_cpu_ms()[0]
     for _ in range(30):
         cv2.GaussianBlur(image, (31, 31), 0)  # large enough that OpenCV splits it over its workers
-    assert worker_cpu_ms() - before > 0
+    assert native_cpu_ms()[0] - before > 0
 
 
 def test_a_metered_run_samples_its_kernels_beside_its_cpu_time(tmp_path: Path) -> None:
@@ -57,16 +57,17 @@ def test_a_metered_run_samples_its_kernels_beside_its_cpu_time(tmp_path: Path) -
     try:
         summary = run(RunSpec(left=str(SAMPLE / "left.mp4"), right=str(SAMPLE / "right.mp4"),
                               calib=str(SAMPLE / "calib.yaml"), jsonl=tmp_path / "out.jsonl", rrd=tmp_path / "out.rrd",
+                              mcap=tmp_path / "out.mcap",
                               max_frames=3 * KERNEL_SAMPLE_EVERY))
     finally:
         KERNELS.enabled = False
     samples = summary.kernel_samples
     assert [n for n, _, _ in samples] == [KERNEL_SAMPLE_EVERY, 2 * KERNEL_SAMPLE_EVERY, 3 * KERNEL_SAMPLE_EVERY]
-    (n0, cpu0, k0), (n1, cpu1, k1) = samples[0], samples[-1]
+    (_, cpu0, k0), (_, cpu1, k1) = samples[0], samples[-1]
     spent = {name: k1[name] - k0.get(name, 0.0) for name in k1}
     # every stage's kernels ran between the samples (the detector on every fifth pair)
-    for name in ("decode", "remap", "grey", "detect", "flow", "disparity", "jpeg", "colormap"):
+    for name in ("decode", "remap", "grey", "detect", "flow", "disparity", "jpeg", "colormap", "rerun", "mcap"):
         assert spent[name] > 0, (name, spent)
-    assert spent[WORKERS] >= 0
+    assert spent[WORKERS] >= 0 and spent[NATIVE] >= 0  # rerun's writer threads: NATIVE, once they have had a tick
     # the kernels are part of the process's CPU time, not more than it
     assert 0 < sum(spent.values()) < (cpu1 - cpu0) * 1e3

@@ -31,6 +31,7 @@ import re
 import socket
 import time
 from pathlib import Path
+from typing import Any
 from urllib.parse import quote
 
 import cv2
@@ -84,6 +85,7 @@ BOX_RADIUS_PX = 1.5
 # durations since the start of the video
 _EPOCH_THRESHOLD_NS = 1_000_000_000_000_000_000
 SCALARS_MAX_AGE_S = 0.25
+SDK = "rerun"  # the kernel meter's name for the SDK's own time (bench reports it apart from OpenCV's)
 
 
 def track_entity(track_id: int, kind: str) -> str:
@@ -152,8 +154,9 @@ class _ScalarColumns:
         for entity, (frames, times, values) in self._rows.items():
             video = (rr.TimeColumn(TIMELINE_VIDEO, timestamp=np.array(times, "datetime64[ns]")) if video_is_timestamp
                      else rr.TimeColumn(TIMELINE_VIDEO, duration=np.array(times, "timedelta64[ns]")))
-            stream.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE_FRAME, sequence=frames), video],
-                                columns=rr.Scalars.columns(scalars=values))
+            KERNELS.timed(SDK, lambda: stream.send_columns(
+                entity, indexes=[rr.TimeColumn(TIMELINE_FRAME, sequence=frames), video],
+                columns=rr.Scalars.columns(scalars=values)))
         self._rows.clear()
         self._since = None
 
@@ -389,20 +392,18 @@ class RerunSink:
         self._scalars.add(entity, result.index, int(result.timestamp_ns), value)
 
     def _set_time(self, stream: rr.RecordingStream, result: FrameResult) -> None:
-        stream.set_time(TIMELINE_FRAME, sequence=result.index)
         t_ns = int(result.timestamp_ns)
         if self._video_is_timestamp is None:  # a timeline cannot change type: decide once
             self._video_is_timestamp = t_ns >= _EPOCH_THRESHOLD_NS
-        if self._video_is_timestamp:
-            stream.set_time(TIMELINE_VIDEO, timestamp=np.datetime64(t_ns, "ns"))
-        else:
-            stream.set_time(TIMELINE_VIDEO, duration=np.timedelta64(t_ns, "ns"))
+        video = {"timestamp": np.datetime64(t_ns, "ns")} if self._video_is_timestamp else {"duration": np.timedelta64(t_ns, "ns")}
+        KERNELS.timed(SDK, stream.set_time, TIMELINE_FRAME, sequence=result.index)
+        KERNELS.timed(SDK, stream.set_time, TIMELINE_VIDEO, **video)
 
     def _log_image(self, stream: rr.RecordingStream, result: FrameResult) -> None:
         # cv2 encodes from BGR, so the JPEG's colours are right without a conversion; a JPEG the
         # run already made for all sinks is used as it is
         jpeg = result.jpeg if result.jpeg is not None else self._jpeg(result.image)
-        stream.log(ENTITY_IMAGE, rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
+        _log(stream, ENTITY_IMAGE, rr.EncodedImage, contents=jpeg, media_type="image/jpeg")
 
     def _jpeg(self, image_bgr: np.ndarray) -> bytes:
         ok, buf = KERNELS.timed("jpeg", cv2.imencode, ".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
@@ -428,41 +429,41 @@ class RerunSink:
         xyxy = np.asarray(boxes, np.float32).reshape(-1, 4)
         # an empty batch clears last frame's boxes (rerun shows the latest value otherwise);
         # centres and half sizes are rerun's own form (its XYXY conversion is Python, per call)
-        stream.log(
+        _log(
+            stream,
             ENTITY_BOXES,
-            rr.Boxes2D(
-                centers=(xyxy[:, :2] + xyxy[:, 2:]) / 2,
-                half_sizes=(xyxy[:, 2:] - xyxy[:, :2]) / 2,
-                labels=labels,
-                colors=colors,
-                radii=BOX_RADIUS_PX,
-                show_labels=False,  # shown by the points below; kept here for hover and selection
-            ),
+            rr.Boxes2D,
+            centers=(xyxy[:, :2] + xyxy[:, 2:]) / 2,
+            half_sizes=(xyxy[:, 2:] - xyxy[:, :2]) / 2,
+            labels=labels,
+            colors=colors,
+            radii=BOX_RADIUS_PX,
+            show_labels=False,  # shown by the points below; kept here for hover and selection
         )
         # rerun wraps a box's label to the box width (so "id 3 · 7.4 m" breaks on a distant person);
         # a point's label does not wrap, and one at the bottom centre lands where the box's would.
-        stream.log(
+        _log(
+            stream,
             ENTITY_BOX_LABELS,
-            rr.Points2D(
-                np.stack([(xyxy[:, 0] + xyxy[:, 2]) / 2, xyxy[:, 3]], axis=1),
-                labels=labels,
-                colors=colors,
-                radii=0.0,
-                show_labels=True,
-            ),
+            rr.Points2D,
+            np.stack([(xyxy[:, 0] + xyxy[:, 2]) / 2, xyxy[:, 3]], axis=1),
+            labels=labels,
+            colors=colors,
+            radii=0.0,
+            show_labels=True,
         )
 
     def _log_people_3d(self, stream: rr.RecordingStream, tracks: tuple[Track, ...]) -> None:
         confirmed = [t for t in tracks if t.confirmed]
-        stream.log(
+        _log(
+            stream,
             ENTITY_PEOPLE_3D,
-            rr.Points3D(
-                np.asarray([t.position_m for t in confirmed], np.float32).reshape(-1, 3),
-                labels=[f"id {t.track_id} · {_metres(t.distance_m)}" for t in confirmed],
-                colors=[_rgba(t.track_id, 255 if t.misses == 0 else COASTING_ALPHA) for t in confirmed],
-                radii=PERSON_RADIUS_M,
-                show_labels=True,
-            ),
+            rr.Points3D,
+            np.asarray([t.position_m for t in confirmed], np.float32).reshape(-1, 3),
+            labels=[f"id {t.track_id} · {_metres(t.distance_m)}" for t in confirmed],
+            colors=[_rgba(t.track_id, 255 if t.misses == 0 else COASTING_ALPHA) for t in confirmed],
+            radii=PERSON_RADIUS_M,
+            show_labels=True,
         )
 
     def _log_distances(self, stream: rr.RecordingStream, result: FrameResult) -> None:
@@ -495,7 +496,7 @@ class RerunSink:
     def _log_alerts(self, stream: rr.RecordingStream, result: FrameResult) -> None:
         for event in result.events:
             level = rr.TextLogLevel.WARN if event.kind == "enter" else rr.TextLogLevel.INFO
-            stream.log(ENTITY_ALERTS, rr.TextLog(event_text(event), level=level))
+            _log(stream, ENTITY_ALERTS, rr.TextLog, event_text(event), level=level)
             if event.kind == "enter":
                 self._alerting.add(event.track_id)
             else:
@@ -506,26 +507,26 @@ class RerunSink:
         # drawn over the people's own boxes and points; empty batches clear them when the alert ends
         alerting = [t for t in result.tracks if t.track_id in self._alerting]
         labels = [f"ALERT id {t.track_id} · {_metres(t.distance_m)}" for t in alerting]
-        stream.log(
+        _log(
+            stream,
             ENTITY_ALERT_BOXES,
-            rr.Boxes2D(
-                array=np.asarray([t.xyxy_px for t in alerting], np.float32).reshape(-1, 4),
-                array_format=rr.Box2DFormat.XYXY,
-                labels=labels,
-                colors=[ALERT_RGB] * len(alerting),
-                radii=ALERT_BOX_RADIUS_PX,
-                show_labels=False,
-            ),
+            rr.Boxes2D,
+            array=np.asarray([t.xyxy_px for t in alerting], np.float32).reshape(-1, 4),
+            array_format=rr.Box2DFormat.XYXY,
+            labels=labels,
+            colors=[ALERT_RGB] * len(alerting),
+            radii=ALERT_BOX_RADIUS_PX,
+            show_labels=False,
         )
-        stream.log(
+        _log(
+            stream,
             ENTITY_ALERT_POINTS,
-            rr.Points3D(
-                np.asarray([t.position_m for t in alerting], np.float32).reshape(-1, 3),
-                labels=labels,
-                colors=[ALERT_RGB] * len(alerting),
-                radii=ALERT_RADIUS_M,
-                show_labels=True,
-            ),
+            rr.Points3D,
+            np.asarray([t.position_m for t in alerting], np.float32).reshape(-1, 3),
+            labels=labels,
+            colors=[ALERT_RGB] * len(alerting),
+            radii=ALERT_RADIUS_M,
+            show_labels=True,
         )
 
     def _log_depth(self, stream: rr.RecordingStream, disparity_px: np.ndarray) -> None:
@@ -537,25 +538,26 @@ class RerunSink:
             )
         # nearest-neighbour halving: averaging would blend foreground and background depths
         half = disparity_px[::2, ::2]
-        stream.log(ENTITY_DEPTH_HALF, rr.DepthImage(depth_mm(half, rig), meter=DEPTH_MM_PER_M, colormap="turbo"))
+        _log(stream, ENTITY_DEPTH_HALF, rr.DepthImage, depth_mm(half, rig), meter=DEPTH_MM_PER_M, colormap="turbo")
         if self.disparity_max_px is None:
             finite = half[np.isfinite(half)]
             top = float(finite.max()) if finite.size else 64.0
             self.disparity_max_px = 16.0 * max(1, math.ceil(top / 16.0))
         # Lossy is fine here: this view is for the eye (values are in the depth image), and a
         # colour-mapped JPEG is ~10x smaller than the float32 image.
-        stream.log(
-            ENTITY_DISPARITY,
-            rr.EncodedImage(
-                contents=self._jpeg(KERNELS.timed("colormap", disparity_colormap, disparity_px, self.disparity_max_px)),
-                media_type="image/jpeg",
-            ),
-        )
+        jpeg = self._jpeg(KERNELS.timed("colormap", disparity_colormap, disparity_px, self.disparity_max_px))
+        _log(stream, ENTITY_DISPARITY, rr.EncodedImage, contents=jpeg, media_type="image/jpeg")
 
     def _require_open(self) -> rr.RecordingStream:
         if self._stream is None:
             raise RuntimeError("RerunSink is closed")
         return self._stream
+
+
+def _log(stream: rr.RecordingStream, entity: str, archetype: Any, *args: Any, **fields: Any) -> None:
+    """`stream.log(entity, archetype(*args, **fields))`, metered as the SDK's work: building an
+    archetype is its conversion to Arrow, in Python, as much the SDK's as the logging itself."""
+    KERNELS.timed(SDK, lambda: stream.log(entity, archetype(*args, **fields)))
 
 
 def _send_blueprint(stream: rr.RecordingStream, layout: rrb.Blueprint, application_id: str) -> None:
