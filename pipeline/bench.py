@@ -131,7 +131,7 @@ def bench_one(left: str, right: str, calib: str, config: Config, work: str) -> d
     return figures
 
 
-def bench(left: str, right: str, calib: str, config: Config, loops: int = 4, sizes: tuple = SIZES) -> dict[str, Any]:
+def bench(left: str, right: str, calib: str, config: Config, loops: int = 12, sizes: tuple = SIZES) -> dict[str, Any]:
     results: dict[str, Any] = {"config": dataclasses.asdict(config), "sizes": {}}
     ctx = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory(prefix="stereo-distance-bench-") as tmp:

@@ -124,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("right", nargs="?", help="right video")
     bench.add_argument("--calib", help="calibration of LEFT RIGHT (OpenCV YAML/XML)")
     bench.add_argument("--sample", type=Path, help="sample folder (default: the bundled recordings/sample)")
-    bench.add_argument("--loops", type=int, default=4, help="play the input forwards and backwards this many times (default 4)")
+    bench.add_argument("--loops", type=int, default=12, help="play the input forwards and backwards this many times (default 12: long enough for the steady state)")
     bench.add_argument("--size", action="append", metavar="WxH", help="frame size to test (repeatable; default 1280x720 and 640x360)")
     bench.add_argument("--json", type=Path, help="write the figures as JSON")
     _add_pipeline_options(bench)
