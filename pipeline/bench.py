@@ -23,10 +23,9 @@ import numpy as np
 from pipeline.calibration import Calibration, load_calibration, write_calibration
 from pipeline.config import Config
 from pipeline.errors import ConfigError
-from pipeline.kernels import NATIVE
+from pipeline.kernels import SINK_LIBRARIES
 
 SIZES = ((1280, 720), (640, 360))
-SINK_LIBRARIES = ("rerun", "mcap", NATIVE)  # the kernel meter's names for the sinks' libraries' time
 
 
 def _scale_frame(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:

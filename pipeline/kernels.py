@@ -24,6 +24,9 @@ from typing import Any, TypeVar
 R = TypeVar("R")
 WORKERS = "worker threads"
 NATIVE = "native library threads"
+RERUN = "rerun"  # the rerun SDK's calls and archetypes
+MCAP = "mcap"  # JSON encoding and the mcap writer
+SINK_LIBRARIES = (RERUN, MCAP, NATIVE)  # the names bench reports apart from the kernels
 
 
 class KernelMeter:

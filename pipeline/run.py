@@ -104,7 +104,6 @@ class Summary:
     pairing: PairingStats = field(default_factory=PairingStats)
     stage_ms: dict[str, float] = field(default_factory=dict)
     done_s: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # when each result came out
-    done_cpu_s: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # process CPU time then
     ages_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # live: each result's age
     cameras: list[CameraStats] = field(default_factory=list)  # live: per stream
     # with the kernel meter on (bench): (pairs done, process CPU s, kernel CPU ms so far) now and then
@@ -114,9 +113,8 @@ class Summary:
         """Count one processed pair; sink times arrive from the writing thread at the end."""
         self.processed += 1
         self.done_s.append(time.monotonic())
-        self.done_cpu_s.append(time.process_time())
         if KERNELS.enabled and self.processed % KERNEL_SAMPLE_EVERY == 0:
-            self.kernel_samples.append((self.processed, self.done_cpu_s[-1], KERNELS.snapshot()))
+            self.kernel_samples.append((self.processed, time.process_time(), KERNELS.snapshot()))
         self.people += len(result.people)
         self.ranged += sum(1 for p in result.people if p.observation.position_m is not None)
         self.alerts += sum(1 for e in result.events if e.kind == "enter")

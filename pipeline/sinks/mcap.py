@@ -24,7 +24,7 @@ import cv2
 from mcap.writer import CompressionType, Writer
 
 from pipeline.errors import ConfigError, OutputError
-from pipeline.kernels import KERNELS
+from pipeline.kernels import KERNELS, MCAP
 from pipeline.sinks.colors import track_color
 from pipeline.sinks.names import (
     TOPIC_ALERT_EVENTS,
@@ -43,7 +43,6 @@ PERSON_SIZE_M = (0.6, 1.7, 0.4)  # width (x), height (y, down), depth (z) of the
 ENTITY_LIFETIME_NS = 500_000_000  # a track's cube fades this long after its last update
 BOX_THICKNESS_PX = 2.0
 LIBRARY = "stereo-distance"
-WRITER = "mcap"  # the kernel meter's name for the JSON encoding and the mcap writer's time
 
 # --- JSON schemas: faithful subsets of github.com/foxglove/schemas (schema/jsonschema) ------------
 _TIME = {
@@ -595,7 +594,7 @@ class McapSink:
         try:
             for topic, message in messages:
                 # JSON encoding and the writer (chunking, zstd) metered as the libraries' work
-                KERNELS.timed(WRITER, lambda: writer.add_message(
+                KERNELS.timed(MCAP, lambda: writer.add_message(
                     channel_id=self._channels[topic], log_time=t_ns, publish_time=t_ns, data=encode(message)))
         except OSError as exc:
             raise OutputError(f"cannot write MCAP file {self._name}: {exc.strerror or exc}") from exc

@@ -40,7 +40,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from pipeline.errors import ConfigError, OutputError
-from pipeline.kernels import KERNELS
+from pipeline.kernels import KERNELS, RERUN
 from pipeline.sinks.colors import track_color
 from pipeline.sinks.names import (
     ENTITY_ALERT_BOXES,
@@ -85,7 +85,6 @@ BOX_RADIUS_PX = 1.5
 # durations since the start of the video
 _EPOCH_THRESHOLD_NS = 1_000_000_000_000_000_000
 SCALARS_MAX_AGE_S = 0.25
-SDK = "rerun"  # the kernel meter's name for the SDK's own time (bench reports it apart from OpenCV's)
 
 
 def track_entity(track_id: int, kind: str) -> str:
@@ -154,7 +153,7 @@ class _ScalarColumns:
         for entity, (frames, times, values) in self._rows.items():
             video = (rr.TimeColumn(TIMELINE_VIDEO, timestamp=np.array(times, "datetime64[ns]")) if video_is_timestamp
                      else rr.TimeColumn(TIMELINE_VIDEO, duration=np.array(times, "timedelta64[ns]")))
-            KERNELS.timed(SDK, lambda: stream.send_columns(
+            KERNELS.timed(RERUN, lambda: stream.send_columns(
                 entity, indexes=[rr.TimeColumn(TIMELINE_FRAME, sequence=frames), video],
                 columns=rr.Scalars.columns(scalars=values)))
         self._rows.clear()
@@ -396,8 +395,8 @@ class RerunSink:
         if self._video_is_timestamp is None:  # a timeline cannot change type: decide once
             self._video_is_timestamp = t_ns >= _EPOCH_THRESHOLD_NS
         video = {"timestamp": np.datetime64(t_ns, "ns")} if self._video_is_timestamp else {"duration": np.timedelta64(t_ns, "ns")}
-        KERNELS.timed(SDK, stream.set_time, TIMELINE_FRAME, sequence=result.index)
-        KERNELS.timed(SDK, stream.set_time, TIMELINE_VIDEO, **video)
+        KERNELS.timed(RERUN, stream.set_time, TIMELINE_FRAME, sequence=result.index)
+        KERNELS.timed(RERUN, stream.set_time, TIMELINE_VIDEO, **video)
 
     def _log_image(self, stream: rr.RecordingStream, result: FrameResult) -> None:
         # cv2 encodes from BGR, so the JPEG's colours are right without a conversion; a JPEG the
@@ -557,7 +556,7 @@ class RerunSink:
 def _log(stream: rr.RecordingStream, entity: str, archetype: Any, *args: Any, **fields: Any) -> None:
     """`stream.log(entity, archetype(*args, **fields))`, metered as the SDK's work: building an
     archetype is its conversion to Arrow, in Python, as much the SDK's as the logging itself."""
-    KERNELS.timed(SDK, lambda: stream.log(entity, archetype(*args, **fields)))
+    KERNELS.timed(RERUN, lambda: stream.log(entity, archetype(*args, **fields)))
 
 
 def _send_blueprint(stream: rr.RecordingStream, layout: rrb.Blueprint, application_id: str) -> None:
