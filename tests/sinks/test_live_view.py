@@ -23,7 +23,7 @@ from pipeline.core.types import StereoRig
 from pipeline.sinks.jsonl import JsonlSink
 from pipeline.sinks.names import ENTITY_CAMERA, ENTITY_IMAGE, ENTITY_SYNC, TOPIC_CALIBRATION, TOPIC_IMAGE, TOPIC_TRACKS
 from pipeline.sinks.record import is_frame_record
-from pipeline.sinks.rerun import RerunSink
+from pipeline.sinks.rerun import RerunSink, track_entity
 from pipeline.sinks.rolling import RollingSink, part_path
 from tests.helpers import REPO, assert_one_line_error, cli, make_result
 from tests.helpers.outputs import (
@@ -268,3 +268,18 @@ def test_split_minutes_gives_closed_self_contained_parts_that_add_up(tmp_path: P
         assert len(reader.blueprints()) == 1
         recording_ids.update(str(store.recording_id) for store in reader.recordings())
     assert len(recording_ids) == 1  # the parts open as one recording in the viewer
+
+
+def test_a_viewer_gets_the_plots_while_they_grow(rig: StereoRig, tmp_path: Path) -> None:
+    """With a viewer attached the plots are sent every SCALARS_MAX_AGE_S, so they trail the image."""
+    path = tmp_path / "live.rrd"
+    with RerunSink(rig, path=path, serve_web=True, web_port=free_port(), grpc_port=free_port()) as sink:
+        for i in range(12):
+            sink.write(make_result(rig, i, people=1))
+            time.sleep(0.05)
+    chunks = [
+        chunk.to_record_batch().column("frame").to_pylist()
+        for chunk in RrdReader(path).stream().to_chunks()
+        if chunk.entity_path == f"/{track_entity(1)}" and not chunk.is_static
+    ]
+    assert len(chunks) >= 2 and sorted(f for c in chunks for f in c) == list(range(12))

@@ -6,6 +6,7 @@ import dataclasses
 import math
 import os
 import re
+import time
 from pathlib import Path
 
 import cv2
@@ -29,7 +30,7 @@ from pipeline.sinks.names import (
     ENTITY_TIMING,
     ENTITY_WORLD,
 )
-from pipeline.sinks.rerun import RerunSink, depth_mm, track_entity
+from pipeline.sinks.rerun import RerunSink, depth_mm, scalars, track_entity
 from pipeline.sinks.rerun.depth import DEPTH_MAX_WIDTH_PX, DEPTH_RELATIVE_STEP, depth_step
 from pipeline.sinks.rerun.sink import COASTING_ALPHA
 from pipeline.sinks.style import person_label
@@ -299,6 +300,9 @@ def test_size_per_frame_is_small(rig: StereoRig, tmp_path: Path) -> None:
     assert per_frame < 150_000, per_frame
 
 
+THREADS_SETTLE_S = 5.0
+
+
 def _os_threads() -> int:
     return len(os.listdir("/proc/self/task"))  # rerun's threads are native: threading cannot see them
 
@@ -319,6 +323,10 @@ def test_closed_sinks_release_rerun_threads(rig: StereoRig, tmp_path: Path) -> N
     one_part(0)
     before = _os_threads()
     paths = [one_part(k) for k in range(1, 6)]
+    # the SDK's native threads end shortly after their stream is dropped, not at once
+    deadline = time.monotonic() + THREADS_SETTLE_S
+    while _os_threads() > before and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert _os_threads() <= before, "threads left behind by closed rerun sinks"
     for path in paths:  # and every part still has its layout
         verify(path)
@@ -368,3 +376,56 @@ def test_depth_mm_rounds_to_a_relative_step(rig: StereoRig) -> None:
     rounded = depth_mm(d, rig, relative_step=0.01).astype(np.float64)
     assert np.all(np.abs(rounded / true_mm - 1) <= 0.005 + 0.5 / true_mm + 1e-5)  # + the millimetre's rounding
     assert len(np.unique(rounded)) < len(np.unique(depth_mm(d, rig))) / 5
+
+
+def _temporal_chunks(path: Path, entity: str) -> list[list[int]]:
+    """The frames of each temporal chunk the file holds for `entity`."""
+    chunks = []
+    for chunk in RrdReader(path).stream().to_chunks():
+        if chunk.entity_path.lstrip("/") == entity and not chunk.is_static:
+            chunks.append(chunk.to_record_batch().column("frame").to_pylist())
+    return chunks
+
+
+def test_a_finished_tracks_plot_is_one_chunk(rig: StereoRig, tmp_path: Path) -> None:
+    """A file alone sends a track's series when the track is gone: one chunk for its whole life
+    (a chunk costs ~1.5 KB and slows the viewer's load), while the live track's goes at close."""
+    path = tmp_path / "plots.rrd"
+    with RerunSink(rig, path=path) as sink:
+        for i in range(40):  # track 2 lives for frames 0..19 only
+            sink.write(make_result(rig, i, people=2 if i < 20 else 1))
+    assert _temporal_chunks(path, track_entity(2)) == [list(range(20))]
+    assert _temporal_chunks(path, track_entity(1)) == [list(range(40))]
+    verify(path)
+
+
+class _Columns:
+    """A stand-in stream that records which frames each send_columns carried."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[str, list[int]]] = []
+
+    def send_columns(self, entity: str, indexes: list[rr.TimeColumn], columns: object) -> None:
+        frames = indexes[0].as_arrow_array().to_pylist()
+        self.sent.append((entity, frames))
+
+
+def test_scalar_columns_send_a_paused_series_at_once_and_the_rest_by_age(monkeypatch: pytest.MonkeyPatch) -> None:
+    clock = [100.0]
+    monkeypatch.setattr(scalars.time, "monotonic", lambda: clock[0])
+    stream = _Columns()
+    columns = scalars.ScalarColumns(10.0, send_paused=True)
+    for i in range(30):
+        columns.add("a", i, i, 1.0)
+        if i < 20:
+            columns.add("b", i, i, [1.0, 2.0])
+        columns.send_due(stream, i, video_is_timestamp=False)  # type: ignore[arg-type]
+        clock[0] += 0.1
+    assert stream.sent == [("b", list(range(20)))]  # at frame 20, the first without it
+    clock[0] += 7.5  # "a" is over 10 s old
+    columns.add("a", 30, 30, 1.0)
+    columns.send_due(stream, 30, video_is_timestamp=False)  # type: ignore[arg-type]
+    assert stream.sent[1:] == [("a", list(range(31)))]
+    columns.add("a", 31, 31, 1.0)
+    columns.send(stream, video_is_timestamp=False)  # type: ignore[arg-type]
+    assert stream.sent[2:] == [("a", [31])]

@@ -4,6 +4,7 @@ and sent as columns."""
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -19,10 +20,11 @@ from pipeline.sinks.names import (
 )
 
 SCALARS_MAX_AGE_S = 0.25  # with a viewer: its plots trail the image by no more than this
-# a file alone: every send is a chunk per series, and a chunk costs ~1.5 KB of the file beside
-# its few values (0.25 s made two thirds of a video recording's bytes); this is also what a
-# crash can cost of the plots (wall time), beside 0.5 s of recording of the rest (`sinks.flush`)
-FILE_SCALARS_MAX_AGE_S = 1.0
+# A file alone: each send is a chunk per series, and a chunk costs ~1.5 KB of the file beside its
+# few values, and the web viewer's load time grows with the chunks. So a series is sent when it
+# pauses (its track is gone) and otherwise every 10 s of wall time, which is also what a crash can
+# cost of the plots (a ten-minute drive's .rrd: 48,650 chunks sent every second, 14,000 this way).
+FILE_SCALARS_MAX_AGE_S = 10.0
 TTC_PLOT_MAX_S = 60.0  # a slow approach's time to collision is not plotted: it would flatten the rest
 RAW_ALPHA = 140  # the raw observations' line, fainter than the smoothed one
 RAW_WIDTH_PX = 0.75
@@ -63,38 +65,63 @@ def series_style(track_id: int, kind: str, color: tuple[int, int, int, int]) -> 
 class ScalarColumns:
     """Scalar samples buffered per entity and sent as columns: one `send_columns` per entity every
     few frames instead of one `log` call per value (a frame has twenty: stage times, distances,
-    sync), which was a fifth of the sink's time. Sent at least every `SCALARS_MAX_AGE_S`, so a live
-    viewer's plots trail its image by no more than that. A sample is one value, or a list of them
-    for an entity that holds several series (one per instance, like the stage times)."""
+    sync), which was a fifth of the sink's time. A sample is one value, or a list of them for an
+    entity that holds several series (one per instance, like the stage times).
 
-    def __init__(self, max_age_s: float = SCALARS_MAX_AGE_S) -> None:
+    An entity is sent once its oldest sample is `max_age_s` old (so a live viewer's plots trail its
+    image by no more than that) and, with `send_paused`, as soon as a frame passes without a sample
+    for it: a finished track's series goes out whole, as one chunk."""
+
+    def __init__(self, max_age_s: float = SCALARS_MAX_AGE_S, *, send_paused: bool = False) -> None:
         self.max_age_s = max_age_s
-        self._rows: dict[str, tuple[list[int], list[int], list[Any]]] = {}
-        self._since: float | None = None  # when the oldest buffered sample came
+        self.send_paused = send_paused
+        self._rows: dict[str, _Rows] = {}
 
     def add(self, entity: str, index: int, t_ns: int, value: float | list[float]) -> None:
-        frames, times, values = self._rows.setdefault(entity, ([], [], []))
-        frames.append(index)
-        times.append(t_ns)
-        values.append(value)
-        if self._since is None:
-            self._since = time.monotonic()
+        rows = self._rows.get(entity)
+        if rows is None:
+            rows = self._rows[entity] = _Rows(time.monotonic())
+        rows.frames.append(index)
+        rows.times.append(t_ns)
+        rows.values.append(value)
 
-    def due(self) -> bool:
-        return self._since is not None and time.monotonic() - self._since >= self.max_age_s
+    def send_due(self, stream: rr.RecordingStream, index: int, video_is_timestamp: bool) -> None:
+        """Send what is due after frame `index` has added its samples."""
+        now = time.monotonic()
+        for entity in [
+            entity
+            for entity, rows in self._rows.items()
+            if now - rows.since >= self.max_age_s or (self.send_paused and rows.frames[-1] < index)
+        ]:
+            self._send(stream, entity, self._rows.pop(entity), video_is_timestamp)
 
     def send(self, stream: rr.RecordingStream, video_is_timestamp: bool) -> None:
-        for entity, (frames, times, values) in self._rows.items():
-            video = (
-                rr.TimeColumn(TIMELINE_VIDEO, timestamp=np.array(times, "datetime64[ns]"))
-                if video_is_timestamp
-                else rr.TimeColumn(TIMELINE_VIDEO, duration=np.array(times, "timedelta64[ns]"))
-            )
-            indexes = [rr.TimeColumn(TIMELINE_FRAME, sequence=frames), video]
-            if isinstance(values[0], list):  # several series: one row of instances per sample
-                columns = rr.Scalars.columns(scalars=np.concatenate(values)).partition([len(v) for v in values])
-            else:
-                columns = rr.Scalars.columns(scalars=values)
-            KERNELS.timed(RERUN, stream.send_columns, entity, indexes=indexes, columns=columns)
-        self._rows.clear()
-        self._since = None
+        """Send everything buffered (at close)."""
+        rows, self._rows = self._rows, {}
+        for entity, entity_rows in rows.items():
+            self._send(stream, entity, entity_rows, video_is_timestamp)
+
+    @staticmethod
+    def _send(stream: rr.RecordingStream, entity: str, rows: _Rows, video_is_timestamp: bool) -> None:
+        video = (
+            rr.TimeColumn(TIMELINE_VIDEO, timestamp=np.array(rows.times, "datetime64[ns]"))
+            if video_is_timestamp
+            else rr.TimeColumn(TIMELINE_VIDEO, duration=np.array(rows.times, "timedelta64[ns]"))
+        )
+        indexes = [rr.TimeColumn(TIMELINE_FRAME, sequence=rows.frames), video]
+        values = rows.values
+        if isinstance(values[0], list):  # several series: one row of instances per sample
+            columns = rr.Scalars.columns(scalars=np.concatenate(values)).partition([len(v) for v in values])
+        else:
+            columns = rr.Scalars.columns(scalars=values)
+        KERNELS.timed(RERUN, stream.send_columns, entity, indexes=indexes, columns=columns)
+
+
+@dataclass(slots=True)
+class _Rows:
+    """One entity's buffered samples, since the monotonic time its oldest came."""
+
+    since: float
+    frames: list[int] = field(default_factory=list)
+    times: list[int] = field(default_factory=list)
+    values: list[Any] = field(default_factory=list)

@@ -185,7 +185,11 @@ class RerunSink:
         self._stages: list[str] = []  # the stage times' series, in order of first appearance
         self._video_is_timestamp: bool | None = None
         self._viewers = spawn or connect_url is not None or serve_web
-        self._scalars = ScalarColumns(SCALARS_MAX_AGE_S if self._viewers else FILE_SCALARS_MAX_AGE_S)
+        self._scalars = (
+            ScalarColumns(SCALARS_MAX_AGE_S)
+            if self._viewers
+            else ScalarColumns(FILE_SCALARS_MAX_AGE_S, send_paused=True)
+        )
         self._flush_clock = FlushClock()
         self._failed = False
         self._entered = False
@@ -280,11 +284,11 @@ class RerunSink:
             self._scalar(ENTITY_LATENCY, result, result.age_ms)
         self._log_alerts(stream, result)
         self._log_stage_times(stream, result)
+        # the plots' values keep their own, slower clock (`ScalarColumns`): a send is a chunk per series
+        self._scalars.send_due(stream, result.index, bool(self._video_is_timestamp))
         if self._flush_clock.due(int(result.timestamp_ns)):
             # a crash loses what the batcher holds: hand it to the file (and viewers) now; a file
-            # alone is waited for, so a writer that failed (a full disk) is known at once. The plots'
-            # values keep their own, slower clock: a send is a chunk per series (+77 % on the
-            # sample's .rrd when they went with every flush; +25 % this way)
+            # alone is waited for, so a writer that failed (a full disk) is known at once
             try:
                 KERNELS.timed(RERUN, stream.flush, timeout_sec=0.0 if self._viewers else FLUSH_WAIT_S)
             except RuntimeError as e:
@@ -292,8 +296,6 @@ class RerunSink:
                 raise OutputError(
                     f"cannot write rerun recording {self.path}: its writer stopped ({e}; a full disk?)"
                 ) from e
-        elif self._scalars.due():
-            self._scalars.send(stream, bool(self._video_is_timestamp))
 
     def _scalar(self, entity: str, result: FrameResult, value: float | list[float]) -> None:
         self._scalars.add(entity, result.index, int(result.timestamp_ns), value)
