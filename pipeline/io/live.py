@@ -108,9 +108,11 @@ class LiveStereo:
         except BaseException:
             self.close()
             raise
+        self._players = [r for r in self.readers if isinstance(r, FilePlayer)]
         self.size: tuple[int, int] = (0, 0)
         self.fps: float | None = None
         self.connected = False
+        self._begun = False
         self.pairs_formed = 0
         self._buffers: list[deque[TimedFrame]] = [deque() for _ in self.readers]
         self._unpaired = [0 for _ in self.readers]
@@ -131,11 +133,13 @@ class LiveStereo:
         self.close()
 
     def connect(self) -> None:
-        players = [r for r in self.readers if isinstance(r, FilePlayer)]
-        if players:  # one start for both files, so their recorded offset plays back as it was
-            playback = Playback(min(p.first_ns for p in players))
-            for p in players:
-                p.playback = playback
+        """Start the cameras and wait for a frame from each (their size). Recordings know theirs
+        already: they start playing with the first pair asked for (`begin`)."""
+        if self._players:
+            self.size = eye_size([r.name for r in self.readers], [r.size for r in self.readers if r.size is not None])
+            self.fps = max([r.nominal_fps for r in self._players if r.nominal_fps], default=None)
+            self.connected = True
+            return
         for r in self.readers:
             r.start()
         deadline = time.monotonic() + self.connect_timeout_s
@@ -151,9 +155,24 @@ class LiveStereo:
                 f"{silent[0]}: cannot open or no frames within {self.connect_timeout_s:g} s (connect_timeout_s)"
             )
         self.size = eye_size([r.name for r in self.readers], [r.size for r in self.readers if r.size is not None])
-        rates = [r.nominal_fps for r in self.readers if isinstance(r, FilePlayer) and r.nominal_fps]
-        self.fps = max(rates) if rates else None
         self.connected = True
+
+    def begin(self, *, keep_waiting: bool = False) -> None:
+        """The consumer is ready (called by the first `pairs()` or `take_all()`): recordings start
+        playing now, and the frames cameras delivered while the pipeline was being built are set
+        apart as `before_start` (not processed, not dropped) unless `keep_waiting` keeps them."""
+        if self._begun:
+            return
+        self._begun = True
+        if self._players:  # one start for both files, so their recorded offset plays back as it was
+            playback = Playback(min(p.first_ns for p in self._players))
+            for p in self._players:
+                p.playback = playback
+                p.start()
+        elif not keep_waiting:
+            with self._cond:
+                for r in self.readers:
+                    r.set_start()
 
     def close(self) -> None:
         for r in self.readers:
@@ -162,6 +181,7 @@ class LiveStereo:
     def take_all(self, timeout_s: float) -> list[list[TimedFrame]]:
         """Every frame each reader holds (per reader, oldest first), after waiting up to
         `timeout_s` for one: for consumers that keep every frame (`record`), not the newest pair."""
+        self.begin(keep_waiting=True)
         with self._cond:
             if not any(r.pending for r in self.readers):
                 self._cond.wait(timeout_s)
@@ -180,6 +200,7 @@ class LiveStereo:
     def pairs(self, should_stop: Callable[[], bool] = never) -> Iterator[StereoFrame]:
         """The newest pair each time one is asked for; ends when `should_stop()` says so or a
         played recording has run out. While a camera is down it waits (checking `should_stop`)."""
+        self.begin()
         while True:
             with self._cond:
                 while True:
@@ -249,9 +270,10 @@ class LiveStereo:
     # --- report --------------------------------------------------------------------------------
 
     def camera_stats(self, processed: int) -> list[CameraStats]:
-        """Per stream: captured = processed + dropped, where dropped counts frames pushed out of
-        the ring, passed over for newer ones or left unpaired, still waiting at the end, and pairs
-        formed but never processed."""
+        """Per stream, from the first pair asked for: captured = processed + dropped, where dropped
+        counts frames pushed out of the ring, passed over for newer ones or left unpaired, still
+        waiting at the end, and pairs formed but never processed. Frames that came before (while
+        the pipeline was being built) are `before_start`."""
         in_flight = self.pairs_formed - processed
         with self._cond:
             return [
@@ -259,6 +281,7 @@ class LiveStereo:
                     name=f"{side} {r.name}" if not self.sbs else r.name,
                     captured=r.captured,
                     processed=processed,
+                    before_start=r.before_start,
                     dropped=r.evicted + self._unpaired[k] + len(self._buffers[k]) + r.pending + in_flight,
                     skipped=r.skipped,
                     gaps_s=tuple(r.gaps_s),

@@ -67,6 +67,7 @@ class LiveReader:
         self.ring = ring
         self.size: tuple[int, int] | None = None
         self.captured = self.taken = self.evicted = self.skipped = 0
+        self.before_start = 0  # frames delivered before the consumer was ready (`set_start`)
         self.gaps_s: list[float] = []
         self.state = "connecting"  # connecting | live | lost | ended
         self._cond = cond
@@ -101,6 +102,13 @@ class LiveReader:
         self._frames.clear()
         self.taken += len(frames)
         return frames
+
+    def set_start(self) -> None:
+        """Count from now: what came so far is `before_start`, and its ring is let go (stale by
+        the time the consumer is ready). Call with `cond` held."""
+        self.before_start += self.captured
+        self._frames.clear()
+        self.captured = self.taken = self.evicted = 0
 
     def _push(self, index: int, timestamp_ns: int, arrived_s: float, image: np.ndarray) -> None:
         size = (image.shape[1], image.shape[0])
@@ -257,6 +265,7 @@ class FilePlayer(LiveReader):
             self._source.close()
             raise SourceError(f"{spec}: no readable frames to play")
         self.first_ns = self._first.timestamp_ns
+        self.size = (self._first.image.shape[1], self._first.image.shape[0])
         self.nominal_fps = self._source.fps
         self.playback: Playback | None = None
 

@@ -31,6 +31,7 @@ class CameraStats:
     skipped: int  # frames of the wrong size (not counted as captured)
     gaps_s: tuple[float, ...]  # each outage, last frame before it to first frame after
     lost_at_end: bool
+    before_start: int = 0  # delivered while the pipeline was being built: neither processed nor dropped
 
 
 @dataclass(frozen=True, slots=True)

@@ -129,6 +129,8 @@ def run(
         summary.approximate, summary.rig = getattr(rectifier, "approximate", False), rectifier.rig
         encoder = _encoder(cfg.output, stack)
         sinks = _open_sinks(spec, rectifier.rig, stack, encoder, on_viewer)
+        if sinks.keys() - {"jsonl"}:  # a sink with images
+            encoder.prepare(rectifier.rig.width_px, rectifier.rig.height_px)
         ahead_ms: dict[str, float] = {}
         pairs = source.pairs(lambda: stop.requested or time.monotonic() >= deadline)
         ahead = _rectified_ahead(pairs, rectifier, ahead_ms, read_ahead=not source.live)

@@ -153,6 +153,8 @@ class Summary:
             )
         for c in self.cameras:
             line = f"camera {c.name}: captured {c.captured}, processed {c.processed}, dropped {c.dropped}"
+            if c.before_start:
+                line += f" (and {c.before_start} before the pipeline was ready)"
             if c.gaps_s:
                 line += f"; reconnected {len(c.gaps_s)}x, gaps " + ", ".join(f"{g:.1f} s" for g in c.gaps_s)
             if c.lost_at_end:

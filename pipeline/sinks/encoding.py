@@ -191,6 +191,12 @@ class ImageEncoder:
         encoded as a key frame when any sink needed one (`pipeline.sinks.base.needs_key_frame`)."""
         return self.encode(result, key=key)
 
+    def prepare(self, width: int, height: int) -> None:
+        """Start the video encoder for frames of this size now (loading FFmpeg takes ~0.4 s), so the
+        first frames of a live run do not wait for it on the writing thread."""
+        if self.is_video and self._video is None:
+            self._video = _VideoEncoder(self.codec, width, height, self.video_quality)
+
     def _encode_video(self, result: FrameResult, key: bool) -> EncodedFrame:
         image = result.image
         height, width = image.shape[:2]

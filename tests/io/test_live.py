@@ -121,6 +121,24 @@ def test_a_side_by_side_stream_gives_hardware_pairs_of_its_halves(
     assert cam.captured == cam.processed + cam.dropped and cam.processed == 3
 
 
+def test_frames_a_camera_sent_while_the_pipeline_was_built_are_counted_apart(
+    cameras: tuple[MjpegServer, MjpegServer],
+) -> None:
+    """Building the pipeline takes a moment after the cameras are open: what they send meanwhile is
+    `before_start`, not a pair the pipeline dropped; the first pair is one that came after."""
+    left, right = cameras
+    with LiveStereo(left.url, right.url) as live:
+        time.sleep(0.5)  # the pipeline being built
+        ready_s = time.monotonic()
+        pairs = [p for _, p in zip(range(5), live.pairs())]
+        stats = live.camera_stats(processed=5)
+    assert pairs[0].arrived_s is not None and pairs[0].arrived_s >= ready_s
+    for cam in stats:
+        assert cam.before_start >= 5  # ~15 frames at 30 fps in 0.5 s
+        assert cam.captured == cam.processed + cam.dropped and cam.processed == 5
+        assert cam.captured < 15  # five pairs at 30 fps, not the frames of the wait
+
+
 def test_a_video_takes_its_frame_times_from_the_timestamps_file_beside_it(tmp_path: Path) -> None:
     video = cut_video(SAMPLE / "left.mp4", tmp_path / "left.avi", 4)
     times = ["1797276582.783616221", "1797276582.814284899", "1797276582.847413424", "1797276582.880000000"]
@@ -287,6 +305,19 @@ def test_realtime_player_releases_every_frame_at_its_recorded_time(short_sample:
         assert times == [i * 100_000_000 for i in range(10)]  # the file's own clock (10 fps)
         # never early: a frame is released no sooner than its time after the start (late is allowed)
         assert all(f.arrived_s >= start_s + f.timestamp_ns / 1e9 - 1e-3 for f in frames)
+
+
+def test_a_recording_played_in_real_time_starts_with_the_first_pair_asked_for(
+    short_sample: tuple[Path, Path],
+) -> None:
+    """However long the pipeline takes to be built, the recording plays from its first frame."""
+    with LiveStereo(*map(str, short_sample), realtime=True) as live:
+        assert live.size == (768, 576) and live.fps == pytest.approx(10.0)
+        time.sleep(0.5)  # five frame periods of building the pipeline
+        first = next(live.pairs())
+        assert first.index == 0
+        stats = live.camera_stats(processed=1)
+    assert all(cam.before_start == 0 for cam in stats)
 
 
 def test_realtime_loop_runs_the_live_path_with_continuing_times(
