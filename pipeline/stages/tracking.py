@@ -10,8 +10,8 @@ tracks by box overlap (for their id only). A track is confirmed after `min_hits`
 after `max_age_s` without one.
 
 `RecordingSmoother` holds results back `smooth_lag_frames` frames and revises their tracks by a
-Rauch–Tung–Striebel pass over each track's last steps (filterpy's `rts_smoother`), so results
-still leave in order, only later.
+Rauch–Tung–Striebel pass over each track's last steps (`rts_first`, all tracks at once), so
+results still leave in order, only later.
 """
 
 from __future__ import annotations
@@ -100,25 +100,42 @@ class _Tracked:
     def snapshot(self, sway_m: float) -> Track:
         return _track(self, self.kf.x.ravel(), self.kf.P, self._z, self._R, sway_m, self.box)
 
-    def smoothed(self, t_ns: int, sway_m: float) -> Track | None:
-        """The track at time `t_ns` (one of its kept steps) revised with every later step kept."""
+    def window(self, t_ns: int) -> list[_Step] | None:
+        """The kept steps from time `t_ns` on (None when it is not one of them): what the smoother
+        revises that step with."""
         steps = list(self.steps)
         k = next((i for i, s in enumerate(steps) if s.t_ns == t_ns), None)
-        if k is None:
-            return None
-        window = steps[k:]
-        if len(window) == 1:
-            x, P = window[0].x, window[0].P
-        else:
-            xs, Ps, _, _ = self.kf.rts_smoother(
-                np.stack([s.x for s in window]),
-                np.stack([s.P for s in window]),
-                Fs=np.stack([s.F for s in window]),
-                Qs=np.stack([s.Q for s in window]),
-            )
-            x, P = xs[0], Ps[0]
-        step = window[0]
+        return None if k is None else steps[k:]
+
+    def smoothed_track(self, t_ns: int, x: np.ndarray, P: np.ndarray, step: _Step, sway_m: float) -> Track:
         return _track(self, x, P, step.z, step.R, sway_m, self.boxes.get(t_ns, self.box))
+
+
+def rts_first(windows: list[list[_Step]]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The first state (x, P) of each window of filter steps, smoothed by a Rauch–Tung–Striebel
+    pass over the window, the windows of one length at once: numpy's batched matrix products
+    instead of one filterpy call per track (0.26 ms each, most of the smoother's time)."""
+    out: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(windows)
+    by_length: dict[int, list[int]] = {}
+    for i, window in enumerate(windows):
+        by_length.setdefault(len(window), []).append(i)
+    for n, members in by_length.items():
+        group = [windows[i] for i in members]
+        X = np.array([[s.x for s in w] for w in group])  # (T, n, 6)
+        P = np.array([[s.P for s in w] for w in group])  # (T, n, 6, 6)
+        F = np.array([[s.F for s in w] for w in group])
+        Q = np.array([[s.Q for s in w] for w in group])
+        xs, Ps = X[:, -1], P[:, -1]
+        for k in range(n - 2, -1, -1):
+            f, pk, xk = F[:, k + 1], P[:, k], X[:, k]
+            predicted = f @ pk @ f.transpose(0, 2, 1) + Q[:, k + 1]
+            # the gain P·Fᵀ·Pp⁻¹, from a solve (P and Pp are symmetric)
+            gain = np.linalg.solve(predicted, f @ pk).transpose(0, 2, 1)
+            xs = xk + (gain @ (xs - (f @ xk[..., None])[..., 0])[..., None])[..., 0]
+            Ps = pk + gain @ (Ps - predicted) @ gain.transpose(0, 2, 1)
+        for j, i in enumerate(members):
+            out[i] = (xs[j], Ps[j])
+    return [o for o in out if o is not None]
 
 
 def _track(
@@ -282,17 +299,21 @@ class Tracker:
         """`result` (from an earlier `update`, within the kept steps) with every track it carries
         replaced by its smoothed state at that time; tracks the smoother no longer holds stay."""
         by_id = {tr.track_id: tr for tr in (*(t for _, t in self._ended), *self._tracks)}
-        sway = self.config.sway_m
+        sway, t_ns = self.config.sway_m, result.timestamp_ns
         revised: dict[int, Track] = {}
+        pending: list[tuple[Track, _Tracked, list[_Step]]] = []
         for track in (*result.tracks, *(p.track for p in result.people if p.track is not None)):
             if track.track_id in revised:
                 continue
             owner = by_id.get(track.track_id)
-            smoothed = owner.smoothed(result.timestamp_ns, sway) if owner is not None else None
-            revised[track.track_id] = (
-                track
-                if smoothed is None
-                else dataclasses.replace(smoothed, hits=track.hits, misses=track.misses, confirmed=track.confirmed)
+            window = owner.window(t_ns) if owner is not None else None
+            revised[track.track_id] = track  # unless smoothed below
+            if owner is not None and window is not None:
+                pending.append((track, owner, window))
+        for (track, owner, window), (x, P) in zip(pending, rts_first([w for _, _, w in pending])):
+            smoothed = owner.smoothed_track(t_ns, x, P, window[0], sway)
+            revised[track.track_id] = dataclasses.replace(
+                smoothed, hits=track.hits, misses=track.misses, confirmed=track.confirmed
             )
         return dataclasses.replace(
             result,

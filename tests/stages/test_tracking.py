@@ -16,7 +16,7 @@ import pytest
 
 from pipeline.core.config import TrackingConfig
 from pipeline.core.types import Detection, Observation
-from pipeline.stages.tracking import Tracker
+from pipeline.stages.tracking import Tracker, _Step, rts_first
 from tests.helpers.walkers import PERIOD_NS, RIG, box_of, observe, walker
 
 
@@ -285,3 +285,43 @@ def test_carried_frames_neither_confirm_nor_refute_tentative_tracks() -> None:
         assert live == [] and persons[0].track is None
     persons, live = tracker.update([_walker_obs(0.6)], 600_000_000)
     assert live == [] and tracker.carry(700_000_000)  # second detector hit: alive, not yet confirmed
+
+
+def _random_windows(rng: np.random.Generator, lengths: list[int]) -> list[list[_Step]]:
+    windows = []
+    for n in lengths:
+        steps = []
+        for k in range(n):
+            dt = 0.0 if k == 1 else float(rng.uniform(0.03, 0.2))  # a step with dt 0: F = I, Q = 0
+            F = np.eye(6)
+            F[:3, 3:] = np.eye(3) * dt
+            Q = np.zeros((6, 6))
+            Q[:3, :3], Q[:3, 3:], Q[3:, :3], Q[3:, 3:] = (
+                np.eye(3) * v for v in (dt**4 / 4, dt**3 / 2, dt**3 / 2, dt**2)
+            )
+            a = rng.normal(size=(6, 6))
+            steps.append(_Step(k, rng.normal(size=6), a @ a.T + np.eye(6) * 0.1, F, Q, None, None))
+        windows.append(steps)
+    return windows
+
+
+def test_the_batched_smoother_is_filterpys_rts_smoother() -> None:
+    """`rts_first` (all tracks at once) gives what filterpy's rts_smoother gives for each window."""
+    from filterpy.kalman import KalmanFilter
+
+    windows = _random_windows(np.random.default_rng(3), [6, 1, 6, 3, 6, 2])
+    got = rts_first(windows)
+    kf = KalmanFilter(dim_x=6, dim_z=3)
+    for window, (x, P) in zip(windows, got, strict=True):
+        if len(window) == 1:
+            want_x, want_P = window[0].x, window[0].P
+        else:
+            xs, Ps, _, _ = kf.rts_smoother(
+                np.stack([s.x for s in window]),
+                np.stack([s.P for s in window]),
+                Fs=np.stack([s.F for s in window]),
+                Qs=np.stack([s.Q for s in window]),
+            )
+            want_x, want_P = xs[0], Ps[0]
+        np.testing.assert_allclose(x, want_x, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(P, want_P, rtol=1e-9, atol=1e-9)
