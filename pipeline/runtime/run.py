@@ -321,7 +321,12 @@ def _open_sinks(
             memory_limit=spec.viewer_memory,
         )
         if split_ns is not None and spec.rrd:  # the viewers get one unbroken stream beside the rolling files
-            sinks["rerun"] = stack.enter_context(rolling(spec.rrd, lambda path: RerunSink(rig, path=path, **options)))
+            from pipeline.sinks.rerun.compact import wait_all
+
+            stack.callback(wait_all)  # after the last part's close (LIFO): its compaction too
+            # a rolled part is compacted beside the run, which goes on meanwhile
+            part = dict(options, compact_background=True)
+            sinks["rerun"] = stack.enter_context(rolling(spec.rrd, lambda path: RerunSink(rig, path=path, **part)))
             live = stack.enter_context(RerunSink(rig, **viewers, **options)) if spec.viewers else None
             if live is not None:
                 sinks["viewer"] = live

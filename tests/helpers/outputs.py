@@ -49,16 +49,21 @@ def rrd_verify(path: Path) -> subprocess.CompletedProcess:
     return subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
 
 
+ROW_ID = "rerun.controls.RowId"
+
+
 class Recording:
     """The rows of one .rrd recording store, per entity path (without the leading '/').
 
-    Time columns come back as integer nanoseconds; `index_types` keeps their arrow types.
+    Time columns come back as integer nanoseconds; `index_types` keeps their arrow types. A row
+    whose components lie in several chunks (a compacted file splits sparse ones off) is one row.
     """
 
     def __init__(self, path: Path) -> None:
         self.temporal: dict[str, list[dict[str, Any]]] = defaultdict(list)
         self.static: dict[str, dict[str, Any]] = defaultdict(dict)
         self.index_types: dict[str, pa.DataType] = {}
+        by_row_id: dict[tuple[str, Any], dict[str, Any]] = {}
         for chunk in RrdReader(path).stream().to_chunks():
             entity = chunk.entity_path.lstrip("/")
             batch = chunk.to_record_batch()
@@ -73,7 +78,16 @@ class Recording:
                 for row in rows:
                     self.static[entity].update({k: v for k, v in row.items() if v is not None})
             else:
-                self.temporal[entity].extend(rows)
+                for row in rows:
+                    row = {k: v for k, v in row.items() if v is not None}  # None: not logged in this row
+                    row_id = row.pop(ROW_ID, None)
+                    merged = by_row_id.get((entity, row_id)) if row_id is not None else None
+                    if merged is None:
+                        self.temporal[entity].append(row)
+                        if row_id is not None:
+                            by_row_id[entity, row_id] = row
+                    else:
+                        merged.update({k: v for k, v in row.items() if v is not None})
         for rows in self.temporal.values():
             rows.sort(key=lambda row: row["frame"])
 

@@ -273,7 +273,7 @@ def test_split_minutes_gives_closed_self_contained_parts_that_add_up(tmp_path: P
 def test_a_viewer_gets_the_plots_while_they_grow(rig: StereoRig, tmp_path: Path) -> None:
     """With a viewer attached the plots are sent every SCALARS_MAX_AGE_S, so they trail the image."""
     path = tmp_path / "live.rrd"
-    with RerunSink(rig, path=path, serve_web=True, web_port=free_port(), grpc_port=free_port()) as sink:
+    with RerunSink(rig, path=path, serve_web=True, web_port=free_port(), grpc_port=free_port(), compact=False) as sink:
         for i in range(12):
             sink.write(make_result(rig, i, people=1))
             time.sleep(0.05)

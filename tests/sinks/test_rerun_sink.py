@@ -31,6 +31,7 @@ from pipeline.sinks.names import (
     ENTITY_WORLD,
 )
 from pipeline.sinks.rerun import RerunSink, depth_mm, scalars, track_entity
+from pipeline.sinks.rerun import compact as compact_module
 from pipeline.sinks.rerun.depth import DEPTH_MAX_WIDTH_PX, DEPTH_RELATIVE_STEP, depth_step
 from pipeline.sinks.rerun.sink import COASTING_ALPHA
 from pipeline.sinks.style import person_label
@@ -341,9 +342,13 @@ def test_video_stream_decodes_back_to_the_frames_logged(rig: StereoRig, tmp_path
         for result in results:
             sink.write(result)
     verify(path)
-    got_codec, samples, frames = rrd_video(Recording(path), ENTITY_IMAGE)
+    rec = Recording(path)
+    got_codec, samples, frames = rrd_video(rec, ENTITY_IMAGE)
     assert got_codec == codec and frames == [r.index for r in results]  # one sample per frame, on its frame
     assert is_video_key_frame(samples[0], codec)
+    # the key-frame marker is sparse, as rerun reads it: `true` on the key frames, absent elsewhere
+    marks = [row.get("VideoStream:is_keyframe") for row in rec.temporal[ENTITY_IMAGE]]
+    assert marks == [[True] if is_video_key_frame(sample, codec) else None for sample in samples]
     decoded = decode_video(samples, codec)
     assert len(decoded) == len(results)
     for frame, result in zip(decoded, results):
@@ -391,7 +396,7 @@ def test_a_finished_tracks_plot_is_one_chunk(rig: StereoRig, tmp_path: Path) -> 
     """A file alone sends a track's series when the track is gone: one chunk for its whole life
     (a chunk costs ~1.5 KB and slows the viewer's load), while the live track's goes at close."""
     path = tmp_path / "plots.rrd"
-    with RerunSink(rig, path=path) as sink:
+    with RerunSink(rig, path=path, compact=False) as sink:  # the chunks as sent
         for i in range(40):  # track 2 lives for frames 0..19 only
             sink.write(make_result(rig, i, people=2 if i < 20 else 1))
     assert _temporal_chunks(path, track_entity(2)) == [list(range(20))]
@@ -429,3 +434,55 @@ def test_scalar_columns_send_a_paused_series_at_once_and_the_rest_by_age(monkeyp
     columns.add("a", 31, 31, 1.0)
     columns.send(stream, video_is_timestamp=False)  # type: ignore[arg-type]
     assert stream.sent[2:] == [("a", [31])]
+
+
+def _chunks_per_entity(path: Path) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for chunk in RrdReader(path).stream().to_chunks():
+        counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + 1
+    return counts
+
+
+def test_a_closed_file_is_compacted_for_the_viewers_with_the_same_data(rig: StereoRig, tmp_path: Path) -> None:
+    """The writer flushes every half second of recording (a chunk per entity each time); on close
+    the file is compacted: far fewer chunks, the same rows."""
+    results = video_results(rig, 40)  # 10 fps: eight flushes
+    paths = {}
+    for compact in (False, True):
+        paths[compact] = tmp_path / f"compact-{compact}.rrd"
+        with RerunSink(rig, path=paths[compact], image_codec="av1", compact=compact) as sink:
+            for result in results:
+                sink.write(result)
+    assert not list(tmp_path.glob(".*"))  # no compacting copy left behind
+    verify(paths[True])
+    written, compacted = _chunks_per_entity(paths[False]), _chunks_per_entity(paths[True])
+    image = f"/{ENTITY_IMAGE}"
+    # compacted: the codec (static), the key-frame markers and the samples
+    assert written[image] >= 8 and compacted[image] <= 3, (written[image], compacted[image])
+    assert sum(compacted.values()) < sum(written.values())
+    a, b = Recording(paths[False]), Recording(paths[True])
+    assert a.temporal.keys() == b.temporal.keys()
+
+    def logged(rows: list[dict]) -> list[dict]:  # the two runs' wall clocks differ, nothing else
+        return [{k: v for k, v in row.items() if k != "log_time"} for row in rows]
+
+    for entity, rows in a.temporal.items():
+        assert logged(b.temporal[entity]) == logged(rows), entity
+    assert rrd_video(b, ENTITY_IMAGE)[1] == rrd_video(a, ENTITY_IMAGE)[1]
+    assert len(RrdReader(paths[True]).blueprints()) == 1
+
+
+def test_a_file_that_cannot_be_compacted_is_left_as_written(
+    rig: StereoRig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setattr(compact_module, "rerun_cli", lambda: "/bin/false")  # the CLI fails
+    path = tmp_path / "as-written.rrd"
+    with caplog.at_level("WARNING"), RerunSink(rig, path=path) as sink:
+        for i in range(10):
+            sink.write(make_result(rig, i))
+    assert "as-written.rrd: left as written (uncompacted): rerun rrd optimize failed: exit code 1" in caplog.text
+    verify(path)
+    assert not list(tmp_path.glob(".*"))
+    monkeypatch.setattr(compact_module, "COMPACT_MAX_BYTES", 0)  # too large to compact in memory
+    before = path.read_bytes()
+    assert compact_module.compact(path) is None and path.read_bytes() == before

@@ -62,6 +62,7 @@ from pipeline.sinks.names import (
 )
 from pipeline.sinks.record import event_text
 from pipeline.sinks.rerun.blueprint import blueprint, send_blueprint
+from pipeline.sinks.rerun.compact import compact
 from pipeline.sinks.rerun.depth import DEPTH_INTERVAL_S, colour_scale_px, depth_image, depth_pinhole, subsample
 from pipeline.sinks.rerun.scalars import (
     FILE_SCALARS_MAX_AGE_S,
@@ -109,6 +110,8 @@ class RerunSink:
     (it drops the oldest data beyond it) and the served stream's buffer for late-joining browsers.
     A browser's viewer has its own fixed limit (rerun's web viewer drops data at about 2.3 GB).
     `recording_id` lets several files (a rolling recording's parts) open as one recording.
+    `compact`: on close the file is compacted for the viewers (`pipeline.sinks.rerun.compact`),
+    waited for, or in the background with `compact_background` (a rolled part beside a live run).
 
     `image_every` / `depth_every`: log the image every N frames / depth on frames whose index is a
     multiple of N and whose disparity is dense, at most one every `depth_interval_s` (boxes, points
@@ -147,8 +150,11 @@ class RerunSink:
         recording_id: str | None = None,
         encoder: ImageEncoder | None = None,
         web_host: str = VIEWER_HOST,
+        compact: bool = True,
+        compact_background: bool = False,
     ) -> None:
         self.path = None if path is None else Path(path)
+        self._compact, self._compact_background = compact, compact_background
         outputs: dict[str, Any] = dict(
             path=self.path,
             spawn=spawn,
@@ -233,6 +239,8 @@ class RerunSink:
             outputs.close()
             if self._own_encoder:
                 self.encoder.close()
+        if self.path is not None and self._compact and not self._failed:
+            compact(self.path, wait=not self._compact_background)
 
     # --- data ----------------------------------------------------------------------------------
 
@@ -326,7 +334,10 @@ class RerunSink:
         if self._need_key and not frame.key:
             return  # a stream cannot start between key frames; the encoder's next one comes soon
         self._need_key = False
-        _log(stream, ENTITY_IMAGE, rr.VideoStream.from_fields, sample=frame.data, is_keyframe=frame.key)
+        # rerun reads is_keyframe as a sparse marker: only key frames carry it (a `false` on every
+        # other sample makes `rerun rrd optimize` refuse to regroup the video by key frame)
+        key = {"is_keyframe": True} if frame.key else {}
+        _log(stream, ENTITY_IMAGE, rr.VideoStream.from_fields, sample=frame.data, **key)
 
     def _log_boxes(self, stream: rr.RecordingStream, result: FrameResult) -> None:
         drawn = person_boxes(result.people, result.tracks)
