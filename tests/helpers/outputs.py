@@ -96,8 +96,8 @@ class Recording:
         return set(self.temporal) | set(self.static)
 
     def series(self, entity: str) -> dict[int, float]:
-        """frame → the scalar logged at `entity`."""
-        return {row["frame"]: row["Scalars:scalars"][0] for row in self.temporal[entity]}
+        """frame → the scalar logged at `entity` (its rows of style aside)."""
+        return {row["frame"]: row["Scalars:scalars"][0] for row in self.temporal[entity] if "Scalars:scalars" in row}
 
 
 def rrd_video(rec: Recording, entity: str) -> tuple[str, list[bytes], list[int]]:

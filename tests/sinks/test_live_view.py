@@ -23,7 +23,7 @@ from pipeline.core.types import StereoRig
 from pipeline.sinks.jsonl import JsonlSink
 from pipeline.sinks.names import ENTITY_CAMERA, ENTITY_IMAGE, ENTITY_SYNC, TOPIC_CALIBRATION, TOPIC_IMAGE, TOPIC_TRACKS
 from pipeline.sinks.record import is_frame_record
-from pipeline.sinks.rerun import RerunSink, track_entity
+from pipeline.sinks.rerun import RerunSink, series_entity
 from pipeline.sinks.rolling import RollingSink, part_path
 from tests.helpers import REPO, assert_one_line_error, cli, make_result
 from tests.helpers.outputs import (
@@ -280,6 +280,7 @@ def test_a_viewer_gets_the_plots_while_they_grow(rig: StereoRig, tmp_path: Path)
     chunks = [
         chunk.to_record_batch().column("frame").to_pylist()
         for chunk in RrdReader(path).stream().to_chunks()
-        if chunk.entity_path == f"/{track_entity(1)}" and not chunk.is_static
+        if chunk.entity_path == f"/{series_entity(0, 'distance')}"
+        and "Scalars:scalars" in chunk.to_record_batch().schema.names
     ]
     assert len(chunks) >= 2 and sorted(f for c in chunks for f in c) == list(range(12))

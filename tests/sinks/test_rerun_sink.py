@@ -30,7 +30,7 @@ from pipeline.sinks.names import (
     ENTITY_TIMING,
     ENTITY_WORLD,
 )
-from pipeline.sinks.rerun import RerunSink, depth_mm, scalars, track_entity
+from pipeline.sinks.rerun import RerunSink, depth_mm, scalars, series_entity
 from pipeline.sinks.rerun import compact as compact_module
 from pipeline.sinks.rerun.depth import DEPTH_MAX_WIDTH_PX, DEPTH_RELATIVE_STEP, depth_step
 from pipeline.sinks.rerun.sink import COASTING_ALPHA
@@ -58,7 +58,8 @@ def test_recording_verifies_and_has_every_entity(recorded: tuple[Path, list[Fram
     rec = Recording(path)
     expected = {
         ENTITY_WORLD, ENTITY_CAMERA, ENTITY_IMAGE, ENTITY_BOXES, ENTITY_DEPTH_CAMERA,
-        ENTITY_DEPTH_IMAGE, ENTITY_PEOPLE_3D, ENTITY_SYNC, ENTITY_TIMING, track_entity(1), track_entity(2),
+        ENTITY_DEPTH_IMAGE, ENTITY_PEOPLE_3D, ENTITY_SYNC, ENTITY_TIMING,
+        series_entity(0, "distance"), series_entity(1, "distance"),
     }  # fmt: skip
     assert expected <= rec.entities, f"missing: {expected - rec.entities}"
     assert len(RrdReader(path).blueprints()) == 1
@@ -75,7 +76,9 @@ def test_per_track_series_hold_raw_and_smoothed_distances(recorded: tuple[Path, 
             if p.track is not None and p.track.track_id == track_id
         }
         smoothed = {r.index: t.distance_m for r in results for t in r.tracks if t.track_id == track_id}
-        rows = rec.temporal[track_entity(track_id)]
+        # track 1 on slot 0, track 2 on slot 1; the style is the slot's from the track's first frame on
+        style, *rows = rec.temporal[series_entity(track_id - 1, "distance")]
+        assert style["frame"] == 0 and style["SeriesLines:names"] == [f"id {track_id}", f"id {track_id} raw"]
         # instance 0 the smoothed distance, instance 1 the raw observation (NaN where there was none)
         assert {row["frame"]: row["Scalars:scalars"][0] for row in rows} == pytest.approx(smoothed, rel=1e-12)
         observed = {
@@ -83,8 +86,6 @@ def test_per_track_series_hold_raw_and_smoothed_distances(recorded: tuple[Path, 
         }
         assert observed == pytest.approx(raw, rel=1e-12)
         assert all(len(row["Scalars:scalars"]) == 2 for row in rows)
-        style = rec.static[track_entity(track_id)]
-        assert style["SeriesLines:names"] == [f"id {track_id}", f"id {track_id} raw"]
     assert rec.series(ENTITY_SYNC) == {i: 1.5 for i in range(FRAMES)}
     # the stage times: one entity, a series per stage in order of first appearance, named in its style
     names = rec.static[ENTITY_TIMING]["SeriesLines:names"]
@@ -98,7 +99,7 @@ def test_per_track_series_hold_raw_and_smoothed_distances(recorded: tuple[Path, 
 def test_timelines_are_frame_index_and_integer_nanoseconds(recorded: tuple[Path, list[FrameResult]]) -> None:
     path, results = recorded
     rec = Recording(path)
-    rows = rec.temporal[track_entity(1)]
+    rows = [row for row in rec.temporal[series_entity(0, "distance")] if "Scalars:scalars" in row]
     assert [row["frame"] for row in rows] == [r.index for r in results]
     assert [row["video_time"] for row in rows] == [r.timestamp_ns for r in results]  # exact, no floats
     assert rec.index_types["video_time"] == pa.duration("ns")
@@ -163,7 +164,7 @@ def test_empty_frames_clear_boxes_and_coasting_tracks_stay_translucent(rig: Ster
     assert boxes[1]["Boxes2D:colors"][0] & 0xFF == COASTING_ALPHA  # rerun packs RGBA as 0xRRGGBBAA
     assert boxes[2]["Boxes2D:labels"] in ([], None)
     assert rec.temporal[ENTITY_PEOPLE_3D][2]["Points3D:positions"] == []
-    assert rec.series(track_entity(1)).keys() == {0, 1}
+    assert rec.series(series_entity(0, "distance")).keys() == {0, 1, 2}  # NaN on 2: gone
 
 
 def test_image_is_a_jpeg_with_colours_in_the_right_order(rig: StereoRig, tmp_path: Path) -> None:
@@ -187,7 +188,7 @@ def test_an_exception_in_the_with_block_still_leaves_a_complete_file(rig: Stereo
             sink.write(make_result(rig, 1))
             raise KeyError("boom")
     verify(path)
-    assert Recording(path).series(track_entity(1)).keys() == {0, 1}
+    assert Recording(path).series(series_entity(0, "distance")).keys() == {0, 1}
 
 
 def test_unwritable_path_raises_output_error_naming_it(rig: StereoRig, tmp_path: Path) -> None:
@@ -383,25 +384,56 @@ def test_depth_mm_rounds_to_a_relative_step(rig: StereoRig) -> None:
     assert len(np.unique(rounded)) < len(np.unique(depth_mm(d, rig))) / 5
 
 
-def _temporal_chunks(path: Path, entity: str) -> list[list[int]]:
-    """The frames of each temporal chunk the file holds for `entity`."""
+def _scalar_chunks(path: Path, entity: str) -> list[list[int]]:
+    """The frames of each chunk of scalar values the file holds for `entity`."""
     chunks = []
     for chunk in RrdReader(path).stream().to_chunks():
-        if chunk.entity_path.lstrip("/") == entity and not chunk.is_static:
-            chunks.append(chunk.to_record_batch().column("frame").to_pylist())
+        batch = chunk.to_record_batch()
+        if chunk.entity_path.lstrip("/") == entity and "Scalars:scalars" in batch.schema.names:
+            chunks.append(batch.column("frame").to_pylist())
     return chunks
 
 
-def test_a_finished_tracks_plot_is_one_chunk(rig: StereoRig, tmp_path: Path) -> None:
-    """A file alone sends a track's series when the track is gone: one chunk for its whole life
+def test_a_finished_persons_plot_is_one_chunk(rig: StereoRig, tmp_path: Path) -> None:
+    """A file alone sends a person's series when the track is gone: one chunk for its whole life
     (a chunk costs ~1.5 KB and slows the viewer's load), while the live track's goes at close."""
     path = tmp_path / "plots.rrd"
     with RerunSink(rig, path=path, compact=False) as sink:  # the chunks as sent
-        for i in range(40):  # track 2 lives for frames 0..19 only
+        for i in range(40):  # track 2 lives for frames 0..19 only; frame 20 ends its line (NaN)
             sink.write(make_result(rig, i, people=2 if i < 20 else 1))
-    assert _temporal_chunks(path, track_entity(2)) == [list(range(20))]
-    assert _temporal_chunks(path, track_entity(1)) == [list(range(40))]
+    assert _scalar_chunks(path, series_entity(1, "distance")) == [list(range(21))]
+    assert _scalar_chunks(path, series_entity(0, "distance")) == [list(range(40))]
     verify(path)
+
+
+def test_a_slot_goes_to_the_next_person_with_a_break_and_their_name(rig: StereoRig, tmp_path: Path) -> None:
+    """People after one another share a plot slot: the line breaks (NaN) where one left, and the
+    next one's name and colour are logged where they start."""
+    first = make_result(rig, 0, people=2)
+    track_a, track_b = first.tracks
+    newcomer = dataclasses.replace(track_a, track_id=7)
+    frames = [
+        first,
+        dataclasses.replace(make_result(rig, 1), people=(), tracks=(track_b,)),  # 1 gone: slot 0 free
+        dataclasses.replace(make_result(rig, 2), people=(), tracks=(track_b, newcomer)),
+    ]
+    path = tmp_path / "slots.rrd"
+    with RerunSink(rig, path=path) as sink:
+        for result in frames:
+            sink.write(result)
+    rows = Recording(path).temporal[series_entity(0, "distance")]
+    names = {row["frame"]: row["SeriesLines:names"] for row in rows if "SeriesLines:names" in row}
+    assert names == {0: ["id 1", "id 1 raw"], 2: ["id 7", "id 7 raw"]}
+    values = {row["frame"]: row["Scalars:scalars"] for row in rows if "Scalars:scalars" in row}
+    assert all(math.isnan(v) for v in values[1]) and values[2][0] == pytest.approx(newcomer.distance_m)
+    assert series_entity(2, "distance") not in Recording(path).entities  # two people at once, two slots
+
+
+def test_plot_slots_take_the_lowest_free_one_but_not_on_the_frame_it_was_given_back() -> None:
+    slots = scalars.PlotSlots()
+    assert slots.update([5, 6]) == ({5: 0, 6: 1}, {})
+    assert slots.update([6, 8]) == ({6: 1, 8: 2}, {5: 0})  # 5 left on this frame: 8 waits for a new slot
+    assert slots.update([6, 8, 9]) == ({6: 1, 8: 2, 9: 0}, {})
 
 
 class _Columns:

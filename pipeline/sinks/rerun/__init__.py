@@ -7,7 +7,7 @@ plots' series and their buffered columns, `depth` the reduced depth image and it
 
 from pipeline.sinks.rerun.blueprint import blueprint
 from pipeline.sinks.rerun.depth import depth_mm
-from pipeline.sinks.rerun.scalars import track_entity
+from pipeline.sinks.rerun.scalars import series_entity
 from pipeline.sinks.rerun.sink import RerunSink
 
-__all__ = ["RerunSink", "blueprint", "depth_mm", "track_entity"]
+__all__ = ["RerunSink", "blueprint", "depth_mm", "series_entity"]

@@ -40,8 +40,10 @@ def blueprint(rig: StereoRig) -> rrb.Blueprint:
             position=(-2.5, -3.0, -2.5), look_target=(0.0, 0.5, 4.5), eye_up=(0.0, -1.0, 0.0)
         ),
     )
+    # no legend: a plot slot's line is drawn in the colour of each person it carried in turn (their
+    # box's), while a legend would name one of them for the whole line
     distance = rrb.TimeSeriesView(
-        name="distance (m)", origin=ENTITY_DISTANCE, plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftTop)
+        name="distance (m)", origin=ENTITY_DISTANCE, plot_legend=rrb.PlotLegend(visible=False)
     )
     closing = rrb.TimeSeriesView(
         name="closing speed (m/s, + approaching)", origin=ENTITY_CLOSING, plot_legend=rrb.PlotLegend(visible=False)

@@ -30,24 +30,39 @@ RAW_ALPHA = 140  # the raw observations' line, fainter than the smoothed one
 RAW_WIDTH_PX = 0.75
 
 
-def track_entity(track_id: int) -> str:
-    """`distance/track_<id>`: the smoothed distance (instance 0) and, on frames where the track was
-    observed, the raw observation (instance 1): two series in one entity, one chunk per send."""
-    return f"{ENTITY_DISTANCE}/track_{track_id}"
+def series_entity(slot: int, kind: str) -> str:
+    """The entity of plot slot `slot` for one kind of series ("distance", "closing" or "ttc"):
+    `distance/slot_3`, `closing_speed/slot_3`, `ttc/slot_3`."""
+    root = {"distance": ENTITY_DISTANCE, "closing": ENTITY_CLOSING, "ttc": ENTITY_TTC}[kind]
+    return f"{root}/slot_{slot}"
 
 
-def motion_entity(root: str, track_id: int) -> str:
-    """`closing_speed/track_<id>` or `ttc/track_<id>`."""
-    return f"{root}/track_{track_id}"
+class PlotSlots:
+    """The plot line (slot) each track is drawn on: the lowest one free when the track first comes,
+    given back the frame after it is gone (and not taken again on that frame, so the line breaks).
 
+    A plot so holds as many entities as people were in view at once, not one per person ever seen:
+    the ten-minute drive had 2,671 tracks, and rerun's web viewer took over 25 minutes to load the
+    8,000 entities they made (one minute without them). Each slot's style is logged when its owner
+    changes, so the line and its legend carry the owner's id and colour (rerun draws each part of a
+    line in the colour logged for it)."""
 
-def series_entity(track_id: int, kind: str) -> str:
-    """The entity path of one of a track's series: "distance", "closing" or "ttc"."""
-    if kind == "closing":
-        return motion_entity(ENTITY_CLOSING, track_id)
-    if kind == "ttc":
-        return motion_entity(ENTITY_TTC, track_id)
-    return track_entity(track_id)
+    def __init__(self) -> None:
+        self._slots: dict[int, int] = {}  # track id → slot
+
+    def update(self, track_ids: list[int]) -> tuple[dict[int, int], dict[int, int]]:
+        """Slots for this frame's tracks: (every track's slot, the slots just given back by tracks
+        that are gone, track id → slot)."""
+        gone = {t: slot for t, slot in self._slots.items() if t not in set(track_ids)}
+        for t in gone:
+            del self._slots[t]
+        taken = set(self._slots.values()) | set(gone.values())
+        for t in track_ids:
+            if t not in self._slots:
+                slot = next(k for k in range(len(taken) + 1) if k not in taken)
+                self._slots[t] = slot
+                taken.add(slot)
+        return dict(self._slots), gone
 
 
 def series_style(track_id: int, kind: str, color: tuple[int, int, int, int]) -> rr.SeriesLines:

@@ -12,9 +12,10 @@ What is logged (entity paths in `pipeline.sinks.names`):
   through, series styling for the sync plot, and a blueprint (layout) that opens ready to read;
 * per frame on timelines `frame` (sequence = index) and `video_time` (integer nanoseconds): the
   rectified left image (one `VideoStream` sample, or a JPEG), one box per person with an
-  `id 3 · 7.4 m` label, 3D points of the confirmed tracks, per-track series (smoothed distance
-  with the raw observation beside it, closing speed, time to collision), the sync residual and
-  the stage times (one entity, a series per stage: every entity costs a chunk per send);
+  `id 3 · 7.4 m` label, 3D points of the confirmed tracks, each person's series (smoothed distance
+  with the raw observation beside it, closing speed, time to collision) on a plot slot reused by
+  the people after them (`PlotSlots`), the sync residual and the stage times (one entity, a
+  series per stage: every entity costs a chunk per send);
 * on frames with a dense disparity that `DepthSchedule` picks (index a multiple of `depth_every`,
   at most one every `depth_interval_s` of stream time; the pipeline follows the same rule): metric
   depth (uint16 millimetres, lossless PNG, at most `DEPTH_MAX_WIDTH_PX` wide) under its own
@@ -68,6 +69,7 @@ from pipeline.sinks.rerun.scalars import (
     FILE_SCALARS_MAX_AGE_S,
     SCALARS_MAX_AGE_S,
     TTC_PLOT_MAX_S,
+    PlotSlots,
     ScalarColumns,
     series_entity,
     series_style,
@@ -186,7 +188,8 @@ class RerunSink:
         self.alert_distance_m = alert_distance_m
         self.alert_ttc_s = alert_ttc_s
         self._alerting: set[tuple[int, str]] = set()  # (track id, rule) in alert
-        self._series_styled: set[tuple[int, str]] = set()  # (track id, kind)
+        self._slots = PlotSlots()
+        self._plotted: dict[int, set[str]] = {}  # track id → the kinds of series it has drawn
         self._latency_styled = False
         self._stages: list[str] = []  # the stage times' series, in order of first appearance
         self._video_is_timestamp: bool | None = None
@@ -392,25 +395,39 @@ class RerunSink:
             for person in result.people
             if person.track is not None and person.observation.distance_m is not None
         }
+        slots, gone = self._slots.update([track.track_id for track in result.tracks])
+        for track_id, slot in gone.items():  # a gap before the slot's next owner: no line between them
+            for kind in self._plotted.pop(track_id, ()):
+                self._scalar(
+                    series_entity(slot, kind), result, [math.nan, math.nan] if kind == "distance" else math.nan
+                )
         for track in result.tracks:
+            slot = slots[track.track_id]
             observed = raw.get(track.track_id)
             # always two instances: a row of one would change the series' shape (rerun warns)
             distances = [track.distance_m, math.nan if observed is None else observed]
-            self._series(stream, result, track.track_id, "distance", distances)
-            self._series(stream, result, track.track_id, "closing", track.closing_speed_mps)
+            self._series(stream, slot, track.track_id, "distance", result, distances)
+            self._series(stream, slot, track.track_id, "closing", result, track.closing_speed_mps)
             ttc = track.ttc_s
             if ttc is not None and ttc <= TTC_PLOT_MAX_S:
-                self._series(stream, result, track.track_id, "ttc", ttc)
+                self._series(stream, slot, track.track_id, "ttc", result, ttc)
 
     def _series(
-        self, stream: rr.RecordingStream, result: FrameResult, track_id: int, kind: str, value: float | list[float]
+        self,
+        stream: rr.RecordingStream,
+        slot: int,
+        track_id: int,
+        kind: str,
+        result: FrameResult,
+        value: float | list[float],
     ) -> None:
-        """One value of a track's series, styled (a static chunk of its own) on its first: a track
-        that never approaches costs no time-to-collision series."""
-        entity = series_entity(track_id, kind)
-        if (track_id, kind) not in self._series_styled:
-            self._series_styled.add((track_id, kind))
-            stream.log(entity, series_style(track_id, kind, _rgba(track_id)), static=True)
+        """One value of a track's series on its slot, styled with the track's name and colour from
+        its first value of this kind on (a track that never approaches draws no time to collision)."""
+        entity = series_entity(slot, kind)
+        plotted = self._plotted.setdefault(track_id, set())
+        if kind not in plotted:
+            plotted.add(kind)
+            stream.log(entity, series_style(track_id, kind, _rgba(track_id)))  # at this frame, on
         self._scalar(entity, result, value)
 
     def _log_stage_times(self, stream: rr.RecordingStream, result: FrameResult) -> None:
