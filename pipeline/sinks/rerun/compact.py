@@ -1,11 +1,11 @@
 """Compacting a finished .rrd: rerun's `rrd optimize` merges its many small chunks into few large ones.
 
 A file is written in small chunks, one per entity each time the writer is flushed (every half
-second of recording, so that a crash loses little). Rerun's viewers load a file chunk by chunk:
-in the web viewer a ten-minute drive of 18,864 chunks had not finished loading after 25 minutes,
-while its compacted copy (13,765 chunks, 11 % smaller) loaded within 9. So a closed file is
-compacted by the CLI rerun-sdk ships, into a hidden file beside it that replaces it only once it
-is complete: whatever happens meanwhile (a kill, a full disk), the file stays readable as written.
+second of recording, so that a crash loses little), and each chunk costs the file ~1.5 KB beside
+its data and the viewer's load some time. Compacting a ten-minute 720p drive takes ~5 s and makes
+it 11 % smaller. So a closed file is compacted by the CLI rerun-sdk ships, into a hidden file
+beside it that replaces it only once it is complete: whatever happens meanwhile (a kill, a full
+disk), the file stays readable as written.
 
 The CLI runs as its own process, niced, so that compacting a rolled part beside a live run does not
 take the run's cores; `wait_all` waits for the ones still running (the end of a run).

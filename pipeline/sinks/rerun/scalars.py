@@ -42,10 +42,10 @@ class PlotSlots:
     given back the frame after it is gone (and not taken again on that frame, so the line breaks).
 
     A plot so holds as many entities as people were in view at once, not one per person ever seen:
-    the ten-minute drive had 2,671 tracks, and rerun's web viewer took over 25 minutes to load the
-    8,000 entities they made (one minute without them). Each slot's style is logged when its owner
-    changes, so the line and its legend carry the owner's id and colour (rerun draws each part of a
-    line in the colour logged for it)."""
+    the ten-minute drive had 2,671 tracks, and rerun's web viewer had loaded half of its compacted
+    file after 12 minutes with the ~6,800 entities they made, all of it in one minute without them.
+    Each slot's style is logged where its owner changes, so each part of the line carries its
+    owner's name and colour (rerun draws a line in the colour logged for each of its parts)."""
 
     def __init__(self) -> None:
         self._slots: dict[int, int] = {}  # track id → slot
