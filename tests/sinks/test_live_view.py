@@ -256,6 +256,7 @@ def test_split_minutes_gives_closed_self_contained_parts_that_add_up(tmp_path: P
         assert len(decode_video([v.data for v in videos], videos[0].format)) == len(videos)
         summary = reader.get_summary()
         assert summary is not None and len(summary.schemas) >= 5  # and its schemas
+    assert not list(tmp_path.glob(".*"))  # every part's compaction finished before the run ended
     for part, frames in zip(sorted(tmp_path.glob("out-*.rrd")), expected):
         assert rrd_verify(part).returncode == 0, part
         rec = Recording(part)
