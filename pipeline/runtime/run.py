@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import importlib
 import logging
 import math
 import time
@@ -124,6 +125,7 @@ def run(
     with contextlib.ExitStack() as stack, StopSignals() as stop:
         stack.enter_context(opencv_threads(spec.opencv_threads))
         notifier = _notifier(spec, alert_command, stack)
+        _import_sinks(spec)  # before the input: cameras deliver from the moment they are opened
         source = stack.enter_context(_open_input(spec))
         rectifier = rectifier_for(spec.calib, calibration, source.size, spec.left, spec.right)
         summary.approximate, summary.rig = getattr(rectifier, "approximate", False), rectifier.rig
@@ -177,6 +179,17 @@ def _calibration(spec: RunSpec) -> AnyCalibration | None:
             "and calibrate, or estimate it on a recording played with realtime"
         )
     return None
+
+
+def _import_sinks(spec: RunSpec) -> None:
+    """Load the modules of the sinks asked for (rerun's takes ~0.7 s): what the pipeline does
+    between opening the cameras and taking their first pair, they deliver frames it never uses."""
+    if spec.rrd or spec.viewers:
+        importlib.import_module("pipeline.sinks.rerun")
+    if spec.mcap:
+        importlib.import_module("pipeline.sinks.mcap")
+    if (spec.rrd or spec.viewers or spec.mcap) and spec.config.output.image_codec != "jpeg":
+        importlib.import_module("av")
 
 
 def _open_input(spec: RunSpec) -> StereoSource:
