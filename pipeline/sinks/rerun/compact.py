@@ -50,8 +50,11 @@ class Compaction:
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
-            preexec_fn=lambda: os.nice(_NICE),
         )
+        try:  # set from here, not in the child before exec (unsafe in a process with threads)
+            os.setpriority(os.PRIO_PROCESS, self._proc.pid, _NICE)
+        except OSError:
+            pass  # it runs at the run's priority
         self._thread = threading.Thread(target=self._finish, name=f"compact:{path.name}", daemon=True)
         self._thread.start()
 

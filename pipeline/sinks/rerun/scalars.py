@@ -53,7 +53,8 @@ class PlotSlots:
     def update(self, track_ids: list[int]) -> tuple[dict[int, int], dict[int, int]]:
         """Slots for this frame's tracks: (every track's slot, the slots just given back by tracks
         that are gone, track id → slot)."""
-        gone = {t: slot for t, slot in self._slots.items() if t not in set(track_ids)}
+        present = set(track_ids)
+        gone = {t: slot for t, slot in self._slots.items() if t not in present}
         for t in gone:
             del self._slots[t]
         taken = set(self._slots.values()) | set(gone.values())
