@@ -136,10 +136,13 @@ class LiveStereo:
         """Start the cameras and wait for a frame from each (their size). Recordings know theirs
         already: they start playing with the first pair asked for (`begin`)."""
         if self._players:
-            self.size = eye_size([r.name for r in self.readers], [r.size for r in self.readers if r.size is not None])
             self.fps = max([r.nominal_fps for r in self._players if r.nominal_fps], default=None)
-            self.connected = True
-            return
+        else:
+            self._start_cameras()
+        self.size = eye_size([r.name for r in self.readers], [r.size for r in self.readers if r.size is not None])
+        self.connected = True
+
+    def _start_cameras(self) -> None:
         for r in self.readers:
             r.start()
         deadline = time.monotonic() + self.connect_timeout_s
@@ -154,8 +157,6 @@ class LiveStereo:
             raise SourceError(
                 f"{silent[0]}: cannot open or no frames within {self.connect_timeout_s:g} s (connect_timeout_s)"
             )
-        self.size = eye_size([r.name for r in self.readers], [r.size for r in self.readers if r.size is not None])
-        self.connected = True
 
     def begin(self, *, keep_waiting: bool = False) -> None:
         """The consumer is ready (called by the first `pairs()` or `take_all()`): recordings start

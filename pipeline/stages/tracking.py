@@ -107,8 +107,9 @@ class _Tracked:
         k = next((i for i, s in enumerate(steps) if s.t_ns == t_ns), None)
         return None if k is None else steps[k:]
 
-    def smoothed_track(self, t_ns: int, x: np.ndarray, P: np.ndarray, step: _Step, sway_m: float) -> Track:
-        return _track(self, x, P, step.z, step.R, sway_m, self.boxes.get(t_ns, self.box))
+    def smoothed_track(self, step: _Step, x: np.ndarray, P: np.ndarray, sway_m: float) -> Track:
+        """The track at kept step `step`, with its smoothed state (x, P)."""
+        return _track(self, x, P, step.z, step.R, sway_m, self.boxes.get(step.t_ns, self.box))
 
 
 def rts_first(windows: list[list[_Step]]) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -311,7 +312,7 @@ class Tracker:
             if owner is not None and window is not None:
                 pending.append((track, owner, window))
         for (track, owner, window), (x, P) in zip(pending, rts_first([w for _, _, w in pending])):
-            smoothed = owner.smoothed_track(t_ns, x, P, window[0], sway)
+            smoothed = owner.smoothed_track(window[0], x, P, sway)
             revised[track.track_id] = dataclasses.replace(
                 smoothed, hits=track.hits, misses=track.misses, confirmed=track.confirmed
             )

@@ -100,6 +100,17 @@ class Recording:
         return {row["frame"]: row["Scalars:scalars"][0] for row in self.temporal[entity] if "Scalars:scalars" in row}
 
 
+def scalar_chunks(path: Path, entity: str) -> list[list[int]]:
+    """The frames of each chunk of scalar values an .rrd holds for `entity` (as written: the plots'
+    sends), in file order."""
+    chunks = []
+    for chunk in RrdReader(path).stream().to_chunks():
+        batch = chunk.to_record_batch()
+        if chunk.entity_path.lstrip("/") == entity and "Scalars:scalars" in batch.schema.names:
+            chunks.append(batch.column("frame").to_pylist())
+    return chunks
+
+
 def rrd_video(rec: Recording, entity: str) -> tuple[str, list[bytes], list[int]]:
     """(codec name as Foxglove spells it, samples in frame order, frame numbers) of a VideoStream."""
     codes = {0x61763031: "av1", 0x61766331: "h264", 0x68657631: "h265"}  # rerun's fourcc values

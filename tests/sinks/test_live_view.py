@@ -34,6 +34,7 @@ from tests.helpers.outputs import (
     read_mcap,
     rrd_verify,
     rrd_video,
+    scalar_chunks,
 )
 
 SAMPLE = REPO / "recordings" / "sample"
@@ -278,10 +279,5 @@ def test_a_viewer_gets_the_plots_while_they_grow(rig: StereoRig, tmp_path: Path)
         for i in range(12):
             sink.write(make_result(rig, i, people=1))
             time.sleep(0.05)
-    chunks = [
-        chunk.to_record_batch().column("frame").to_pylist()
-        for chunk in RrdReader(path).stream().to_chunks()
-        if chunk.entity_path == f"/{series_entity(0, 'distance')}"
-        and "Scalars:scalars" in chunk.to_record_batch().schema.names
-    ]
+    chunks = scalar_chunks(path, series_entity(0, "distance"))
     assert len(chunks) >= 2 and sorted(f for c in chunks for f in c) == list(range(12))

@@ -36,7 +36,7 @@ from pipeline.sinks.rerun.depth import DEPTH_MAX_WIDTH_PX, DEPTH_RELATIVE_STEP, 
 from pipeline.sinks.rerun.sink import COASTING_ALPHA
 from pipeline.sinks.style import person_label
 from tests.helpers import make_result
-from tests.helpers.outputs import Recording, decode_video, is_video_key_frame, psnr_db, rrd_video, verify
+from tests.helpers.outputs import Recording, decode_video, is_video_key_frame, psnr_db, rrd_video, scalar_chunks, verify
 from tests.helpers.videos import video_results
 
 FRAMES = 6
@@ -384,16 +384,6 @@ def test_depth_mm_rounds_to_a_relative_step(rig: StereoRig) -> None:
     assert len(np.unique(rounded)) < len(np.unique(depth_mm(d, rig))) / 5
 
 
-def _scalar_chunks(path: Path, entity: str) -> list[list[int]]:
-    """The frames of each chunk of scalar values the file holds for `entity`."""
-    chunks = []
-    for chunk in RrdReader(path).stream().to_chunks():
-        batch = chunk.to_record_batch()
-        if chunk.entity_path.lstrip("/") == entity and "Scalars:scalars" in batch.schema.names:
-            chunks.append(batch.column("frame").to_pylist())
-    return chunks
-
-
 def test_a_finished_persons_plot_is_one_chunk(rig: StereoRig, tmp_path: Path) -> None:
     """A file alone sends a person's series when the track is gone: one chunk for its whole life
     (a chunk costs ~1.5 KB and slows the viewer's load), while the live track's goes at close."""
@@ -401,8 +391,8 @@ def test_a_finished_persons_plot_is_one_chunk(rig: StereoRig, tmp_path: Path) ->
     with RerunSink(rig, path=path, compact=False) as sink:  # the chunks as sent
         for i in range(40):  # track 2 lives for frames 0..19 only; frame 20 ends its line (NaN)
             sink.write(make_result(rig, i, people=2 if i < 20 else 1))
-    assert _scalar_chunks(path, series_entity(1, "distance")) == [list(range(21))]
-    assert _scalar_chunks(path, series_entity(0, "distance")) == [list(range(40))]
+    assert scalar_chunks(path, series_entity(1, "distance")) == [list(range(21))]
+    assert scalar_chunks(path, series_entity(0, "distance")) == [list(range(40))]
     verify(path)
 
 

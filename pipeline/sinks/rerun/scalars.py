@@ -21,9 +21,9 @@ from pipeline.sinks.names import (
 
 SCALARS_MAX_AGE_S = 0.25  # with a viewer: its plots trail the image by no more than this
 # A file alone: each send is a chunk per series, and a chunk costs ~1.5 KB of the file beside its
-# few values, and the web viewer's load time grows with the chunks. So a series is sent when it
-# pauses (its track is gone) and otherwise every 10 s of wall time, which is also what a crash can
-# cost of the plots (a ten-minute drive's .rrd: 48,650 chunks sent every second, 14,000 this way).
+# few values (a ten-minute drive's plots sent every second were 42,000 of its 48,650 chunks). So a
+# series is sent when it pauses (no one on its slot for a frame) and otherwise every 10 s of wall
+# time, which is also what a crash can cost of the plots.
 FILE_SCALARS_MAX_AGE_S = 10.0
 TTC_PLOT_MAX_S = 60.0  # a slow approach's time to collision is not plotted: it would flatten the rest
 RAW_ALPHA = 140  # the raw observations' line, fainter than the smoothed one
@@ -86,7 +86,7 @@ class ScalarColumns:
 
     An entity is sent once its oldest sample is `max_age_s` old (so a live viewer's plots trail its
     image by no more than that) and, with `send_paused`, as soon as a frame passes without a sample
-    for it: a finished track's series goes out whole, as one chunk."""
+    for it: a series that stops goes out whole, as one chunk."""
 
     def __init__(self, max_age_s: float = SCALARS_MAX_AGE_S, *, send_paused: bool = False) -> None:
         self.max_age_s = max_age_s
