@@ -4,8 +4,8 @@
 
 The model (`detectors/models/yolo_fastest_body.onnx`, converted from the darknet release by
 `detectors/convert_darknet.py`; licence in `detectors/NOTICE`) takes any input whose sides are
-multiples of 32. The whole frame is resized (RGB, 0..1; area averaging to shrink, cubic to
-enlarge) into an input of the frame's own aspect (within the rounding to 32) at the scale the
+multiples of 32. The whole frame is resized (RGB, 0..1; halvings and a linear last step to shrink,
+cubic to enlarge) into an input of the frame's own aspect (within the rounding to 32) at the scale the
 smallest person of interest needs:
 
 - the native scale, an input of the cfg's 320x320 area, when people of `min_height_px` are at
@@ -33,6 +33,7 @@ import numpy as np
 from detectors import register
 from detectors.cadence import SharedOptions, split_options, wrap
 from pipeline.core.errors import DetectorError
+from pipeline.core.images import shrink
 from pipeline.core.types import Detection
 
 MODEL_PATH = Path(__file__).resolve().parent / "models" / "yolo_fastest_body.onnx"
@@ -186,9 +187,10 @@ class YoloFastestDetector:
         w, h = self.input_size_for(w0, h0)
         if (w, h) == (w0, h0):
             resized = image
-        else:  # area averaging to shrink (no aliasing), cubic to enlarge (sharper small people than linear)
-            shrink = w * h < w0 * h0
-            resized = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_CUBIC)
+        elif w * h < w0 * h0:  # averaged down (little aliasing)
+            resized = shrink(image, (w, h))
+        else:  # cubic to enlarge: sharper small people than linear
+            resized = cv2.resize(image, (w, h), interpolation=cv2.INTER_CUBIC)
         tensor = cv2.dnn.blobFromImage(resized, 1.0 / 255.0, swapRB=True)
         names = [head.output for head in self.heads]
         outputs = self.session.run(names, {self.input_name: tensor})
