@@ -17,6 +17,7 @@ results still leave in order, only later.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -47,6 +48,22 @@ class _Step:
     R: np.ndarray | None
 
 
+@functools.lru_cache(maxsize=64)
+def _transition(dt: float, accel_sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Constant-velocity F and its white-noise-acceleration Q over `dt` s, per axis
+    [dt^4/4, dt^3/2; dt^3/2, dt^2]·σa² (read-only: every track of a frame, and the frames of a
+    steady stream, share them)."""
+    F = np.eye(6)
+    F[:3, 3:] = np.eye(3) * dt
+    q = accel_sigma**2
+    Q = np.zeros((6, 6))
+    Q[:3, :3] = np.eye(3) * dt**4 / 4 * q
+    Q[:3, 3:] = Q[3:, :3] = np.eye(3) * dt**3 / 2 * q
+    Q[3:, 3:] = np.eye(3) * dt**2 * q
+    F.flags.writeable = Q.flags.writeable = False
+    return F, Q
+
+
 class _Tracked:
     def __init__(self, track_id: int, obs: Observation, t_ns: int, r: np.ndarray, keep_steps: int) -> None:
         self.track_id = track_id
@@ -71,18 +88,10 @@ class _Tracked:
         if dt <= 0:
             self._F, self._Q = np.eye(6), np.zeros((6, 6))
             return
-        self.kf.F = np.eye(6)
-        self.kf.F[:3, 3:] = np.eye(3) * dt
-        # white-noise acceleration, per axis: [dt^4/4, dt^3/2; dt^3/2, dt^2]·σa²
-        q = accel_sigma**2
-        Q = np.zeros((6, 6))
-        Q[:3, :3] = np.eye(3) * dt**4 / 4 * q
-        Q[:3, 3:] = Q[3:, :3] = np.eye(3) * dt**3 / 2 * q
-        Q[3:, 3:] = np.eye(3) * dt**2 * q
-        self.kf.Q = Q
+        self.kf.F, self.kf.Q = F, Q = _transition(dt, accel_sigma)
         self.kf.predict()
         self.last_ns = t_ns
-        self._F, self._Q, self._z, self._R = self.kf.F.copy(), Q, None, None
+        self._F, self._Q, self._z, self._R = F, Q, None, None
 
     def update(self, z: np.ndarray, r: np.ndarray) -> None:
         self.kf.update(z.reshape(3, 1), R=r)
@@ -197,6 +206,18 @@ class Tracker:
         lateral = z * self.config.lateral_sigma_px / self.rig.focal_px
         return sz**2 * np.outer(ray, ray) + np.diag([lateral**2, lateral**2, 0.0]) + np.eye(3) * self.config.sway_m**2
 
+    def _gated_cost(self, observations: list[Observation], noise: list[np.ndarray]) -> np.ndarray:
+        """[observations, tracks] squared Mahalanobis distance of each position from each track's
+        prediction, 1e6 beyond the gate; every pair in one batched solve (H = [I 0], so H·P·Hᵀ is
+        P's position block and H·x the predicted position)."""
+        z = np.array([o.position_m for o in observations], dtype=np.float64)  # (n, 3)
+        x = np.array([tr.kf.x[:3, 0] for tr in self._tracks])  # (m, 3)
+        block = np.array([tr.kf.P[:3, :3] for tr in self._tracks])  # (m, 3, 3)
+        s = block[None] + np.asarray(noise)[:, None]  # (n, m, 3, 3)
+        innovation = (z[:, None] - x[None])[..., None]  # (n, m, 3, 1)
+        d2 = (innovation.transpose(0, 1, 3, 2) @ np.linalg.solve(s, innovation))[..., 0, 0]
+        return np.where(d2 <= self.config.gate, d2, 1e6)
+
     def carry(self, t_ns: int) -> list[Detection]:
         """Boxes of the tracks the detector saw last time, moved to time `t_ns` (for frames it
         skips): the last box shifted by the projected motion of the predicted position and scaled
@@ -237,15 +258,7 @@ class Tracker:
         noise = {i: self._measurement_noise(observations[i]) for i in ranged}
         assigned: dict[int, _Tracked] = {}
         if ranged and self._tracks:
-            cost = np.full((len(ranged), len(self._tracks)), 1e6)
-            for row, i in enumerate(ranged):
-                z = np.asarray(observations[i].position_m).reshape(3, 1)
-                for col, tr in enumerate(self._tracks):
-                    s = tr.kf.H @ tr.kf.P @ tr.kf.H.T + noise[i]
-                    innovation = z - tr.kf.H @ tr.kf.x
-                    d2 = float((innovation.T @ np.linalg.solve(s, innovation)).item())
-                    if d2 <= cfg.gate:
-                        cost[row, col] = d2
+            cost = self._gated_cost([observations[i] for i in ranged], [noise[i] for i in ranged])
             for row, col in zip(*linear_sum_assignment(cost)):
                 if cost[row, col] < 1e6:
                     assigned[ranged[row]] = self._tracks[col]

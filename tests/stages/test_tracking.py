@@ -325,3 +325,24 @@ def test_the_batched_smoother_is_filterpys_rts_smoother() -> None:
             want_x, want_P = xs[0], Ps[0]
         np.testing.assert_allclose(x, want_x, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(P, want_P, rtol=1e-9, atol=1e-9)
+
+
+def test_the_batched_gate_is_each_pairs_mahalanobis_distance() -> None:
+    """`_gated_cost` (every observation against every track in one solve) gives, pair by pair,
+    (z − Hx)ᵀ(HPHᵀ + R)⁻¹(z − Hx) from the filter's own H, and 1e6 beyond the gate."""
+    rng = np.random.default_rng(5)
+    tracker = Tracker(RIG, TrackingConfig())
+    for frame in range(3):  # four people at different depths, so their P differ
+        tracker.update([observe(-3.0 + 2 * k, 0.5, 6.0 + 3 * k, rng) for k in range(4)], frame * PERIOD_NS)
+    assert len(tracker._tracks) == 4
+    observations = [observe(-3.0 + 2 * k + rng.normal(0, 0.3), 0.5, 6.0 + 3 * k, rng) for k in (0, 2, 3)]
+    observations.append(observe(8.0, 0.5, 20.0))  # far from every track: gated out
+    noise = [tracker._measurement_noise(o) for o in observations]
+    cost = tracker._gated_cost(observations, noise)
+    assert cost.shape == (4, len(tracker._tracks))
+    for row, (obs, r) in enumerate(zip(observations, noise)):
+        for col, tr in enumerate(tracker._tracks):
+            innovation = np.asarray(obs.position_m).reshape(3, 1) - tr.kf.H @ tr.kf.x
+            d2 = float((innovation.T @ np.linalg.solve(tr.kf.H @ tr.kf.P @ tr.kf.H.T + r, innovation)).item())
+            assert cost[row, col] == pytest.approx(d2 if d2 <= TrackingConfig().gate else 1e6, rel=1e-12)
+    assert (cost[:3] < 1e6).any(axis=1).all() and (cost[3] == 1e6).all()
