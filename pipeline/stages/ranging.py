@@ -40,6 +40,12 @@ _REFINE_MAX_SHIFT_PX = 0.5  # beyond SGBM's sub-pixel error: the alignment locke
 _EDGE_PX = 2.0  # a box this close to the top or bottom edge is cut by it
 
 
+def _mean(values: np.ndarray) -> np.floating:
+    """`values.mean()` to the bit (a float32 sum over the count, in float32) without the Python
+    layers of `ndarray.mean`, which cost 7 µs a call against 2 and run twice per refinement step."""
+    return np.add.reduce(values) / values.size
+
+
 def _central(box: tuple[float, float, float, float], shrink: float, shape: tuple[int, int]) -> tuple[slice, slice]:
     x1, y1, x2, y2 = box
     cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
@@ -97,10 +103,11 @@ def refine_disparity(
         return d0
     w = left_grey.shape[1]
     ys, xs = np.nonzero(mask)
+    left = left_grey[rows, cols][mask]  # the same pixels in the same (row-major) order as ys, xs
     if ys.size > _REFINE_MAX_PIXELS:
         keep = np.linspace(0, ys.size - 1, _REFINE_MAX_PIXELS).astype(np.intp)
-        ys, xs = ys[keep], xs[keep]
-    left = left_grey[ys + rows.start, xs + cols.start].astype(np.float32)
+        ys, xs, left = ys[keep], xs[keep], left[keep]
+    left = left.astype(np.float32)
     # only the strip of the right image the shifts can reach (plus Sobel's border) is needed
     c0 = int(np.floor(cols.start - d0 - _REFINE_MAX_SHIFT_PX)) - 2
     c1 = int(np.ceil(cols.stop - d0 + _REFINE_MAX_SHIFT_PX)) + 2
@@ -111,7 +118,7 @@ def refine_disparity(
     grad = cv2.Sobel(right_f, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
     ys = (ys + rows.start - r0).astype(np.float32)
     xs = (xs + cols.start - c0).astype(np.float32)
-    left_zm = left - left.mean()
+    left_zm = left - _mean(left)
     sy = ys.reshape(1, -1)
     x_lo, x_hi = xs.min(), xs.max()
     d = d0
@@ -123,7 +130,7 @@ def refine_disparity(
         # error on the sample instead of 0.120 %)
         r = cv2.remap(right_f, sx, sy, cv2.INTER_LINEAR).ravel()
         g = cv2.remap(grad, sx, sy, cv2.INTER_LINEAR).ravel()
-        e = left_zm - (r - r.mean())
+        e = left_zm - (r - _mean(r))
         gg = float(np.dot(g, g))
         if gg < 1e-6 * g.size:
             return d0
