@@ -110,6 +110,19 @@ class FrameSource:
         self.close()
 
 
+def _open_video(path: str) -> cv2.VideoCapture:
+    """FFmpeg decoding on the reading thread alone; another backend if FFmpeg cannot open it.
+
+    The reader already runs beside the pipeline's other threads, and FFmpeg's own decoding threads
+    cost CPU to hand frames between them: a 1280x720 MPEG-4 frame took 1.1-1.5 ms of CPU on one
+    thread against 1.7-2.1 ms with the default two."""
+    cap = cv2.VideoCapture(path, cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, 1])
+    if cap.isOpened():
+        return cap
+    cap.release()
+    return cv2.VideoCapture(path)
+
+
 class VideoSource(FrameSource):
     """A video file in any container OpenCV reads; times from a `<stem>.timestamps.txt` beside it
     (one per frame, as `record` writes) or else from the container's timestamps."""
@@ -120,7 +133,7 @@ class VideoSource(FrameSource):
             raise SourceError(f"{path}: no such video file")
         if not os.access(path, os.R_OK):
             raise SourceError(f"{path}: cannot read video file (permission denied)")
-        self._cap = cv2.VideoCapture(str(path))
+        self._cap = _open_video(str(path))
         if not self._cap.isOpened():
             raise SourceError(f"{path}: cannot open as a video (not a format OpenCV can decode)")
         ok, first = self._cap.read()
