@@ -61,29 +61,38 @@ class Head:
 
 
 def decode(
-    heads: list[Head], outputs: list[np.ndarray], input_wh: tuple[int, int], frame_wh: tuple[int, int]
+    heads: list[Head],
+    outputs: list[np.ndarray],
+    input_wh: tuple[int, int],
+    frame_wh: tuple[int, int],
+    min_score: float = -math.inf,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Raw head outputs [1, k·(5+C), gh, gw] → ([n, 4] x1, y1, x2, y2 in frame pixels, [n] person
     scores), as darknet's yolo layer: centre (cell + σ(t)·s − (s−1)/2) · stride, size anchor · exp(t),
-    score σ(objectness) · σ(class 0); the input stretched over the frame."""
+    score σ(objectness) · σ(class 0); the input stretched over the frame. Only the cells scoring
+    `min_score` or more are decoded (in the same order): a few of the thousands a frame has."""
     w, h = input_wh
     sx, sy = frame_wh[0] / w, frame_wh[1] / h
     all_boxes, all_scores = [], []
     for head, out in zip(heads, outputs):
         _, _, gh, gw = out.shape
-        k, sxy = len(head.anchors_px), head.scale_x_y
-        t = out.reshape(k, 5 + head.classes, gh, gw)
-        sig = 1.0 / (1.0 + np.exp(-t[:, [0, 1, 4, 5]]))  # tx, ty, objectness, person
-        cols = np.arange(gw, dtype=np.float32)[None, None, :]
-        rows = np.arange(gh, dtype=np.float32)[None, :, None]
-        cx = (cols + sig[:, 0] * sxy - (sxy - 1) / 2) * (w / gw)
-        cy = (rows + sig[:, 1] * sxy - (sxy - 1) / 2) * (h / gh)
-        bw = np.exp(np.minimum(t[:, 2], 10.0)) * head.anchors_px[:, 0, None, None]
-        bh = np.exp(np.minimum(t[:, 3], 10.0)) * head.anchors_px[:, 1, None, None]
+        sxy = head.scale_x_y
+        t = out.reshape(len(head.anchors_px), 5 + head.classes, gh, gw)
+        scores = _sigmoid(t[:, 4]) * _sigmoid(t[:, 5])  # objectness · person, [k, gh, gw]
+        anchor, row, col = np.nonzero(scores >= min_score)
+        cells = t[anchor, :, row, col]  # [n, 5 + C]
+        cx = (col.astype(np.float32) + _sigmoid(cells[:, 0]) * sxy - (sxy - 1) / 2) * (w / gw)
+        cy = (row.astype(np.float32) + _sigmoid(cells[:, 1]) * sxy - (sxy - 1) / 2) * (h / gh)
+        bw = np.exp(np.minimum(cells[:, 2], 10.0)) * head.anchors_px[anchor, 0]
+        bh = np.exp(np.minimum(cells[:, 3], 10.0)) * head.anchors_px[anchor, 1]
         boxes = np.stack([(cx - bw / 2) * sx, (cy - bh / 2) * sy, (cx + bw / 2) * sx, (cy + bh / 2) * sy], -1)
         all_boxes.append(boxes.reshape(-1, 4))
-        all_scores.append((sig[:, 2] * sig[:, 3]).reshape(-1))
+        all_scores.append(scores[anchor, row, col])
     return np.concatenate(all_boxes), np.concatenate(all_scores)
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-x))
 
 
 def _positive(name: str, value: Any) -> float:
@@ -179,8 +188,9 @@ class YoloFastestDetector:
             self._sizes[key] = (max(m, round(width * scale / m) * m), max(m, round(height * scale / m) * m))
         return self._sizes[key]
 
-    def raw(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every decoded box before the threshold and NMS: ([n, 4] x1, y1, x2, y2 frame pixels, [n] scores)."""
+    def raw(self, image: np.ndarray, min_score: float = -math.inf) -> tuple[np.ndarray, np.ndarray]:
+        """The decoded boxes scoring `min_score` or more, before the threshold and NMS: ([n, 4] x1,
+        y1, x2, y2 frame pixels, [n] scores)."""
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise DetectorError(f"yolo-fastest: expected an HxWx3 uint8 BGR image, got {image.shape} {image.dtype}")
         h0, w0 = image.shape[:2]
@@ -194,14 +204,13 @@ class YoloFastestDetector:
         tensor = cv2.dnn.blobFromImage(resized, 1.0 / 255.0, swapRB=True)
         names = [head.output for head in self.heads]
         outputs = self.session.run(names, {self.input_name: tensor})
-        return decode(self.heads, outputs, (w, h), (w0, h0))
+        return decode(self.heads, outputs, (w, h), (w0, h0), min_score)
 
     def __call__(self, image: np.ndarray, *, frame_index: int = -1) -> list[Detection]:
-        boxes, scores = self.raw(image)
         # a floor under the threshold: an evaluation asking for every box (-inf) gets those that
         # can matter, not the thousands of empty cells a large input has
-        keep = scores >= max(self.score_threshold, SCORE_FLOOR)
-        return nms(boxes[keep], scores[keep], self.nms_iou, image.shape[1], image.shape[0])
+        boxes, scores = self.raw(image, max(self.score_threshold, SCORE_FLOOR))
+        return nms(boxes, scores, self.nms_iou, image.shape[1], image.shape[0])
 
 
 def nms(boxes: np.ndarray, scores: np.ndarray, iou: float, width: int, height: int) -> list[Detection]:

@@ -126,6 +126,21 @@ def test_decoder_places_boxes_as_darknets_yolo_layer() -> None:
     assert boxes[best] == pytest.approx([(80 - 30) * 2, 48 - 30, (80 + 30) * 2, 48 + 30], abs=1e-4)
 
 
+def test_decoding_only_the_cells_above_a_score_gives_the_same_boxes_in_the_same_order() -> None:
+    rng = np.random.default_rng(2)
+    heads = [
+        Head("a", np.array([[10.0, 20.0], [30.0, 60.0], [5.0, 9.0]], np.float32), 1.05),
+        Head("b", np.array([[40.0, 90.0]], np.float32)),
+    ]
+    outputs = [rng.normal(0, 3, (1, 3 * 6, 4, 5)).astype(np.float32), rng.normal(0, 3, (1, 6, 2, 3)).astype(np.float32)]
+    boxes, scores = decode(heads, outputs, (160, 128), (320, 200))
+    assert boxes.shape == (3 * 20 + 6, 4)
+    keep = scores >= 0.3
+    assert 0 < keep.sum() < len(scores)
+    some_boxes, some_scores = decode(heads, outputs, (160, 128), (320, 200), min_score=0.3)
+    assert np.array_equal(some_boxes, boxes[keep]) and np.array_equal(some_scores, scores[keep])
+
+
 def test_input_is_native_unless_the_smallest_person_needs_more() -> None:
     native = YoloFastestDetector()
     assert native.input_size_for(768, 576) == (384, 288)  # the cfg's 320x320 area, the frame's aspect
