@@ -33,7 +33,7 @@ from pipeline.stages.rectify import Rectified, Rectifier
 from pipeline.stages.tracking import Tracker
 
 Box = tuple[float, float, float, float]
-_HINT_PX = 16  # a person's disparity is searched for ±16 px around its last
+_HINT_PX = 8  # a person's disparity is searched for ±8 px around its last
 
 
 @dataclass(slots=True)
