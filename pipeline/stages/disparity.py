@@ -189,6 +189,11 @@ class DisparityMatcher:
             # SGBM matches a column from `span` columns into its image on; the right image's
             # columns start `low` further left, at 0 at the least
             s0 = max(low, c0 - span)
+            # columns left of `low` have no match at `low` or more (they would need the right
+            # image's columns below 0): a box reaching into them keeps only the columns after
+            c0 = max(c0, s0)
+            if c1 <= c0:
+                continue
             e1 = min(w, max(c1, s0 + span + bs + 1))  # OpenCV's minimum width
             if e1 - s0 <= span + bs // 2:
                 continue  # an image narrower than the search: nothing can be matched

@@ -199,3 +199,17 @@ def test_a_box_cut_by_the_top_or_bottom_edge_is_not_too_short_to_be_a_person() -
     # still too tall when cut: a 5 m box is no person
     tall = Detection((300.0, 0.0, 330.0, 480.0), 1.0)
     assert locate([tall], Disparity(np.full((480, 640), RIG.disparity_px(6.0), np.float32)), RIG, cfg) == []
+
+
+def test_a_box_left_of_its_expected_disparity_keeps_the_columns_that_can_match() -> None:
+    """A person near the left edge expected at a high disparity: columns left of the search's
+    lowest disparity cannot be matched there; the rest of the box is, and nothing else moves."""
+    left, right = render_scene(RIG, background_m=4.0, cards=[])  # 52.5 px everywhere
+    matcher = DisparityMatcher(RIG, DisparityConfig())
+    box, expected = (10.0, 100.0, 120.0, 300.0), (44.5, 60.5)  # a 16-disparity search from 44
+    (win,) = matcher.windows((RIG.height_px, RIG.width_px), [box], [expected])
+    assert win.span == 16 and win.s0 == win.low == win.c0 > int(box[0]) and win.c1 > win.c0
+    disp = matcher.regions(grey(left), grey(right), [box], expected=[expected])
+    inside = disp.values_px[120:280, win.c0 + win.span + 8 : 110]
+    assert np.nanmedian(inside) == pytest.approx(RIG.disparity_px(4.0), abs=0.2)
+    assert np.isnan(disp.values_px[:, : win.c0]).all()
