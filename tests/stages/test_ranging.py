@@ -202,8 +202,8 @@ def test_a_box_cut_by_the_top_or_bottom_edge_is_not_too_short_to_be_a_person() -
 
 
 def test_a_box_left_of_its_expected_disparity_keeps_the_columns_that_can_match() -> None:
-    """A person near the left edge expected at a high disparity: columns left of the search's
-    lowest disparity cannot be matched there; the rest of the box is, and nothing else moves."""
+    """A person near the left edge expected at a high disparity: the columns left of the search's
+    lowest disparity cannot be matched there and stay NaN; the rest of the box is matched."""
     left, right = render_scene(RIG, background_m=4.0, cards=[])  # 52.5 px everywhere
     matcher = DisparityMatcher(RIG, DisparityConfig())
     box, expected = (10.0, 100.0, 120.0, 300.0), (44.5, 60.5)  # a 16-disparity search from 44
