@@ -131,8 +131,6 @@ def run(
         summary.approximate, summary.rig = getattr(rectifier, "approximate", False), rectifier.rig
         encoder = _encoder(cfg.output, stack)
         sinks = _open_sinks(spec, rectifier.rig, stack, encoder, on_viewer)
-        if sinks.keys() - {"jsonl"}:  # a sink with images
-            encoder.prepare(rectifier.rig.width_px, rectifier.rig.height_px)
         ahead_ms: dict[str, float] = {}
         pairs = source.pairs(lambda: stop.requested or time.monotonic() >= deadline)
         ahead = _rectified_ahead(pairs, rectifier, ahead_ms, read_ahead=not source.live)
@@ -140,7 +138,7 @@ def run(
         lag = 0 if source.live else cfg.tracking.smooth_lag_frames
         stages = _stages(spec, rectifier, source.live, lag)
         results = process(ahead, stages)
-        writer = _writer(spec, sinks, encoder)
+        writer = _writer(spec, sinks, encoder, rectifier.rig)
         expected = min([n for n in (source.expected_pairs, spec.max_frames) if n], default=None)
         emit = _Outputs(Alerter(cfg.alerts), notifier, writer, summary, on_progress, expected)
         smoother = RecordingSmoother(stages.tracker, lag)
@@ -230,12 +228,16 @@ def _encoder(out: OutputConfig, stack: contextlib.ExitStack) -> ImageEncoder:
     return encoder
 
 
-def _writer(spec: RunSpec, sinks: dict[str, Sink], encoder: ImageEncoder) -> SinkWriter:
-    """The writing thread; the image encoder only for the sinks with images, and a free-space check
-    before each write, so a disk that fills up stops the run cleanly before it tears a file."""
+def _writer(spec: RunSpec, sinks: dict[str, Sink], encoder: ImageEncoder, rig: StereoRig) -> SinkWriter:
+    """The writing thread; the image encoder only for the sinks with images, started now (so a live
+    run's first frames do not wait for FFmpeg to load there), and a free-space check before each
+    write, so a disk that fills up stops the run cleanly before it tears a file."""
     files = [Path(p) for p in (spec.rrd, spec.mcap, spec.jsonl) if p is not None]
     guard = SpaceGuard(files).check if files else None
-    return SinkWriter(sinks, encoder if {"rerun", "mcap"} & sinks.keys() else None, before_write=guard)
+    images = bool({"rerun", "mcap"} & sinks.keys())
+    if images:
+        encoder.prepare(rig.width_px, rig.height_px)
+    return SinkWriter(sinks, encoder if images else None, before_write=guard)
 
 
 @dataclass(slots=True)
