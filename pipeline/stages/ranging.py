@@ -29,7 +29,7 @@ import numpy as np
 
 from pipeline.core.config import RangingConfig
 from pipeline.core.images import GreyImage
-from pipeline.core.numeric import median
+from pipeline.core.numeric import mean, median
 from pipeline.core.types import Detection, Disparity, Observation, StereoRig
 
 _REFINE_STEPS = 6
@@ -38,12 +38,6 @@ _REFINE_STEPS = 6
 _REFINE_MAX_PIXELS = 16384
 _REFINE_MAX_SHIFT_PX = 0.5  # beyond SGBM's sub-pixel error: the alignment locked onto something else
 _EDGE_PX = 2.0  # a box this close to the top or bottom edge is cut by it
-
-
-def _mean(values: np.ndarray) -> np.floating:
-    """`values.mean()` to the bit (a float32 sum over the count, in float32) without the Python
-    layers of `ndarray.mean`, which cost 7 µs a call against 2 and run twice per refinement step."""
-    return np.add.reduce(values) / values.size
 
 
 def _central(box: tuple[float, float, float, float], shrink: float, shape: tuple[int, int]) -> tuple[slice, slice]:
@@ -118,7 +112,7 @@ def refine_disparity(
     grad = cv2.Sobel(right_f, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
     ys = (ys + rows.start - r0).astype(np.float32)
     xs = (xs + cols.start - c0).astype(np.float32)
-    left_zm = left - _mean(left)
+    left_zm = left - mean(left)
     sy = ys.reshape(1, -1)
     x_lo, x_hi = xs.min(), xs.max()
     d = d0
@@ -130,7 +124,7 @@ def refine_disparity(
         # error on the sample instead of 0.120 %)
         r = cv2.remap(right_f, sx, sy, cv2.INTER_LINEAR).ravel()
         g = cv2.remap(grad, sx, sy, cv2.INTER_LINEAR).ravel()
-        e = left_zm - (r - _mean(r))
+        e = left_zm - (r - mean(r))
         gg = float(np.dot(g, g))
         if gg < 1e-6 * g.size:
             return d0

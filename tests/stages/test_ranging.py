@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.core.config import DisparityConfig, RangingConfig
-from pipeline.core.numeric import median
+from pipeline.core.numeric import mean, median
 from pipeline.core.types import Detection, Disparity, StereoRig
 from pipeline.stages.disparity import DisparityMatcher, disparity_range
 from pipeline.stages.ranging import locate, locate_with_rejects
@@ -183,6 +183,15 @@ def test_median_is_numpys_for_odd_and_even_counts() -> None:
         values = rng.normal(size=n).astype(np.float32)
         assert median(values) == float(np.median(values))
     assert median(np.array([4.0, 1.0, 3.0, 2.0], np.float32)) == 2.5
+
+
+def test_mean_is_numpys_to_the_bit() -> None:
+    rng = np.random.default_rng(4)
+    for n in (1, 7, 256, 1001, 16384, 40000):
+        for dtype in (np.float32, np.float64):
+            values = (rng.random(n) * 255).astype(dtype)
+            got, want = mean(values), values.mean()
+            assert got == want and got.dtype == want.dtype
 
 
 def test_a_box_cut_by_the_top_or_bottom_edge_is_not_too_short_to_be_a_person() -> None:
