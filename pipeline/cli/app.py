@@ -15,11 +15,11 @@ import sys
 
 from pipeline.cli.options import EXIT_ERROR, EXIT_INTERRUPTED, SYNC_ADVICE
 from pipeline.core.errors import StereoDistanceError, SyncError
-from pipeline.runtime.malloc import few_malloc_arenas
+from pipeline.runtime.native import before_threads
 
 
 def build_parser() -> argparse.ArgumentParser:
-    # the groups load numpy (whose BLAS may start threads): after `few_malloc_arenas`, so imported here
+    # the groups load numpy (whose BLAS starts threads): after `before_threads`, so imported here
     from pipeline.cli import batch, bench, calib, cloud, detect, record, repair, run, track
 
     parser = argparse.ArgumentParser(prog="stereo-distance", description="How far people are from a stereo camera.")
@@ -48,7 +48,7 @@ def _quiet_decoders(verbose: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    few_malloc_arenas()
+    before_threads()
     parser = build_parser()
     args = parser.parse_args(argv)
     _quiet_decoders(args.verbose)

@@ -146,13 +146,14 @@ def prepare(
 
 def bench_one(left: str, right: str, calib: str, config: Config, work: str) -> dict[str, Any]:
     """Run the pipeline with every output and the kernel meter on; in a fresh process, set up as the
-    CLI sets up its own (the allocator first, before the run's threads)."""
+    CLI sets up its own (`before_threads`, before the run's threads; OpenBLAS, loaded with this
+    module, took its thread count from the environment the parent set)."""
     from pipeline.core.kernels import KERNELS
-    from pipeline.runtime.malloc import few_malloc_arenas
+    from pipeline.runtime.native import before_threads
     from pipeline.runtime.run import RunSpec, run
     from pipeline.runtime.summary import KERNEL_SAMPLE_EVERY
 
-    few_malloc_arenas()
+    before_threads()
 
     outdir = Path(work)
     spec = RunSpec(
