@@ -145,7 +145,6 @@ class StereoFrame:
         return self.sync_residual_ns / 1e6
 
 
-@dataclass(frozen=True, slots=True, eq=False)
 class Disparity:
     """Left-referenced disparity in float32 pixels, NaN where invalid (never SGBM's ×16 int16).
 
@@ -153,11 +152,51 @@ class Disparity:
     only the people's boxes were matched), so a silent fall-back to full frames can be caught.
     `dense`: every pixel was matched (a full frame, or a map at reduced resolution with the boxes
     on top): what a depth image may show.
+
+    A map matched only in boxes keeps just their patches (`of_patches`): `region` reads it where
+    the ranging does without the rest, NaN, ever being made (at 720p a 3.7 MB image a frame, held
+    by every result in flight); `values_px` makes the whole image, once, for a caller that needs it.
     """
 
-    values_px: np.ndarray
-    coverage: float = 1.0
-    dense: bool = True
+    __slots__ = ("_values", "_patches", "shape", "coverage", "dense")
+
+    def __init__(self, values_px: np.ndarray, coverage: float = 1.0, dense: bool = True) -> None:
+        self._values: np.ndarray | None = values_px
+        self._patches: tuple[tuple[int, int, np.ndarray], ...] = ()
+        self.shape: tuple[int, int] = (values_px.shape[0], values_px.shape[1])
+        self.coverage, self.dense = coverage, dense
+
+    @classmethod
+    def of_patches(
+        cls, shape: tuple[int, int], patches: list[tuple[int, int, np.ndarray]], coverage: float
+    ) -> Disparity:
+        """An image of `shape`, NaN but for `patches` (top row, left column, values), later ones
+        over earlier ones where they overlap; not dense."""
+        disparity = cls.__new__(cls)
+        disparity._values, disparity._patches = None, tuple(patches)
+        disparity.shape, disparity.coverage, disparity.dense = (int(shape[0]), int(shape[1])), coverage, False
+        return disparity
+
+    @property
+    def values_px(self) -> np.ndarray:
+        if self._values is None:
+            self._values = self.region(slice(0, self.shape[0]), slice(0, self.shape[1]))
+            self._patches = ()
+        return self._values
+
+    def region(self, rows: slice, cols: slice) -> np.ndarray:
+        """`values_px[rows, cols]` (two slices of step 1); of a patch map, made from its patches."""
+        if self._values is not None:
+            return self._values[rows, cols]
+        r0, r1, _ = rows.indices(self.shape[0])
+        c0, c1, _ = cols.indices(self.shape[1])
+        out = np.full((max(0, r1 - r0), max(0, c1 - c0)), np.nan, np.float32)
+        for top, left, values in self._patches:
+            a0, a1 = max(r0, top), min(r1, top + values.shape[0])
+            b0, b1 = max(c0, left), min(c1, left + values.shape[1])
+            if a0 < a1 and b0 < b1:
+                out[a0 - r0 : a1 - r0, b0 - c0 : b1 - c0] = values[a0 - top : a1 - top, b0 - left : b1 - left]
+        return out
 
 
 def iou(a: tuple[float, ...], b: tuple[float, ...]) -> float:

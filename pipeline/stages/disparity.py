@@ -36,6 +36,19 @@ def disparity_range(rig: StereoRig, config: DisparityConfig) -> int:
 Range = tuple[float, float]  # the disparities (px) a box's person is expected between
 
 
+def union_area(rects: list[tuple[int, int, int, int]]) -> int:
+    """Pixels in the union of rectangles (r0, r1, c0, c1), exactly: on the grid of their edges."""
+    if not rects:
+        return 0
+    rows = sorted({r for r0, r1, _, _ in rects for r in (r0, r1)})
+    cols = sorted({c for _, _, c0, c1 in rects for c in (c0, c1)})
+    covered = np.zeros((len(rows) - 1, len(cols) - 1), bool)
+    for r0, r1, c0, c1 in rects:
+        covered[rows.index(r0) : rows.index(r1), cols.index(c0) : cols.index(c1)] = True
+    cells = np.outer(np.diff(rows), np.diff(cols))
+    return int(cells[covered].sum())
+
+
 def _to_pixels(raw: np.ndarray, low: int = 0) -> np.ndarray:
     """OpenCV's ×16 disparities (minDisparity 0) in pixels, plus `low`, the shift the right image
     was matched at; NaN where invalid (OpenCV marks those −16)."""
@@ -145,8 +158,8 @@ class DisparityMatcher:
         over the full range.
         """
         h, w = left_grey.shape
-        values = into.values_px if into is not None else np.full((h, w), np.nan, np.float32)
-        done = np.zeros((h, w), bool)
+        patches: list[tuple[int, int, np.ndarray]] = []
+        matched: list[tuple[int, int, int, int]] = []  # the windows' rows and columns, for the coverage
         for win in self.windows((h, w), boxes, expected):
             box_values = self._match(left_grey, right_grey, win)
             if win.span < self.num_disparities and not _settled(box_values, win.low, win.span):
@@ -156,10 +169,15 @@ class DisparityMatcher:
                     continue
                 win = full[0]
                 box_values = self._match(left_grey, right_grey, win)
-            values[win.r0 : win.r1, win.c0 : win.c1] = box_values
-            done[win.r0 : win.r1, win.s0 : win.e1] = True
-        coverage = float(np.count_nonzero(done)) / done.size + (into.coverage if into is not None else 0.0)
-        return Disparity(values, coverage=min(1.0, coverage), dense=into is not None and into.dense)
+            patches.append((win.r0, win.c0, box_values))
+            matched.append((win.r0, win.r1, win.s0, win.e1))
+        coverage = union_area(matched) / (h * w)
+        if into is None:
+            return Disparity.of_patches((h, w), patches, coverage)
+        values = into.values_px
+        for top, left, box_values in patches:
+            values[top : top + box_values.shape[0], left : left + box_values.shape[1]] = box_values
+        return Disparity(values, coverage=min(1.0, coverage + into.coverage), dense=into.dense)
 
     @staticmethod
     def _match(left_grey: np.ndarray, right_grey: GreyImage, win: Window) -> np.ndarray:

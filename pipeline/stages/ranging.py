@@ -61,8 +61,8 @@ def measured_part(box: tuple[float, float, float, float], config: RangingConfig)
 
 def box_disparity(box: tuple[float, float, float, float], disparity: Disparity, config: RangingConfig) -> float | None:
     """The box's disparity by `config.statistic` (before refinement), None if too few valid pixels."""
-    rows, cols = _central(box, config.shrink, disparity.values_px.shape)
-    patch = disparity.values_px[rows, cols]
+    rows, cols = _central(box, config.shrink, disparity.shape)
+    patch = disparity.region(rows, cols)
     values = patch[~np.isnan(patch)]
     if values.size < config.min_valid_pixels or values.size < config.min_valid_fraction * max(1, patch.size):
         return None
@@ -89,8 +89,8 @@ def refine_disparity(
     The pixels used are those of the central region whose SGBM disparity is within max(1, 8 %) of
     `d0` (the person, not what is behind them) and that have image gradient to align on.
     """
-    rows, cols = _central(box, config.shrink, disparity.values_px.shape)
-    d_patch = disparity.values_px[rows, cols]
+    rows, cols = _central(box, config.shrink, disparity.shape)
+    d_patch = disparity.region(rows, cols)
     with np.errstate(invalid="ignore"):
         mask = np.abs(d_patch - d0) <= max(1.0, 0.08 * d0)
     if np.count_nonzero(mask) < config.min_valid_pixels:

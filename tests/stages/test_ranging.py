@@ -11,7 +11,7 @@ import pytest
 from pipeline.core.config import DisparityConfig, RangingConfig
 from pipeline.core.numeric import mean, median
 from pipeline.core.types import Detection, Disparity, StereoRig
-from pipeline.stages.disparity import DisparityMatcher, disparity_range
+from pipeline.stages.disparity import DisparityMatcher, disparity_range, union_area
 from pipeline.stages.ranging import locate, locate_with_rejects
 from tests.helpers.synthetic import render_scene
 
@@ -222,3 +222,41 @@ def test_a_box_left_of_its_expected_disparity_keeps_the_columns_that_can_match()
     inside = disp.values_px[120:280, win.c0 + win.span + 8 : 110]
     assert np.nanmedian(inside) == pytest.approx(RIG.disparity_px(4.0), abs=0.2)
     assert np.isnan(disp.values_px[:, : win.c0]).all()
+
+
+def test_a_box_only_map_reads_as_the_whole_image_it_stands_for() -> None:
+    """Overlapping boxes matched into patches: every region read, and the whole image made from
+    them, are what pasting them in order over NaN gives, and the matcher's coverage is the union
+    of its windows."""
+    left, right = render_scene(RIG, background_m=6.0, cards=[])
+    matcher = DisparityMatcher(RIG, DisparityConfig())
+    boxes = [(100.0, 80.0, 220.0, 400.0), (180.0, 60.0, 300.0, 300.0), (400.0, 200.0, 470.0, 330.0)]
+    disp = matcher.regions(grey(left), grey(right), boxes)
+    assert not disp.dense and disp.shape == (RIG.height_px, RIG.width_px)
+    whole = np.full(disp.shape, np.nan, np.float32)
+    windows = matcher.windows(disp.shape, boxes)
+    for win in windows:  # the second box's window is pasted over the first's where they overlap
+        whole[win.r0 : win.r1, win.c0 : win.c1] = matcher._match(grey(left), grey(right), win)
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        r0, c0 = int(rng.integers(0, 470)), int(rng.integers(0, 630))
+        rows, cols = slice(r0, r0 + int(rng.integers(1, 200))), slice(c0, c0 + int(rng.integers(1, 300)))
+        np.testing.assert_array_equal(disp.region(rows, cols), whole[rows, cols])
+    np.testing.assert_array_equal(disp.values_px, whole)
+    mask = np.zeros(disp.shape, bool)
+    for win in windows:
+        mask[win.r0 : win.r1, win.s0 : win.e1] = True
+    assert disp.coverage == np.count_nonzero(mask) / mask.size > 0
+
+
+def test_union_area_counts_each_pixel_once() -> None:
+    rng = np.random.default_rng(7)
+    for n in (0, 1, 2, 5, 12):
+        rects = []
+        for _ in range(n):
+            r0, c0 = int(rng.integers(0, 50)), int(rng.integers(0, 60))
+            rects.append((r0, r0 + int(rng.integers(1, 30)), c0, c0 + int(rng.integers(1, 40))))
+        mask = np.zeros((80, 100), bool)
+        for r0, r1, c0, c1 in rects:
+            mask[r0:r1, c0:c1] = True
+        assert union_area(rects) == np.count_nonzero(mask)
