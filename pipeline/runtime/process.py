@@ -18,6 +18,7 @@ from collections.abc import Generator, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from detectors.base import Detector
@@ -71,7 +72,6 @@ def process(frames: Iterable[StereoFrame | Rectified], stages: Stages) -> Genera
     )
     live = LiveDetector(stages.detector, stages.detect_every) if stages.detect_live else None
     depth = DepthSchedule(stages.dense_every, stages.dense_interval_s) if stages.dense_every else None
-    flows = stages.detect_live or (stages.box_flow is not None and stages.detect_every > 1)
     previous_grey: np.ndarray | None = None
     previous: list[Observation] = []
     try:
@@ -84,13 +84,12 @@ def process(frames: Iterable[StereoFrame | Rectified], stages: Stages) -> Genera
             t1 = clock()
             rect = given if isinstance(given, Rectified) else stages.rectifier.prepare(given)
             frame = rect.frame
-            left_grey, right_grey = rect.left_grey, rect.right_grey  # made where the matcher and the ranging read them
-            # the box flow follows the whole image: on the pairs the detector skips, and live on every pair
-            whole_grey = np.asarray(left_grey) if flows else None
+            left_grey = KERNELS.timed("grey", cv2.cvtColor, rect.left, cv2.COLOR_BGR2GRAY)
+            right_grey = rect.right_grey  # rectified where the matcher and the ranging read it
             t2 = clock()
             detected = k % stages.detect_every == 0 if live is None else False
             detector_ms = None
-            arrived = live.poll(whole_grey) if live is not None and whole_grey is not None else None
+            arrived = live.poll(left_grey) if live is not None else None
             if arrived is not None:
                 # boxes of an earlier pair, followed through every pair since to this one
                 detections, detector_ms = _follow(arrived, stages.box_flow), arrived.ms
@@ -99,14 +98,14 @@ def process(frames: Iterable[StereoFrame | Rectified], stages: Stages) -> Genera
                 detections = pending.result()  # "detect" then times only the wait for what was not done yet
             elif detected:
                 detections = KERNELS.timed("detect", stages.detector, rect.left, frame_index=frame.index)
-            elif stages.box_flow is not None and previous_grey is not None and whole_grey is not None:
-                moved = stages.box_flow(previous_grey, whole_grey, [o.detection.xyxy_px for o in previous])
+            elif stages.box_flow is not None and previous_grey is not None:
+                moved = stages.box_flow(previous_grey, left_grey, [o.detection.xyxy_px for o in previous])
                 detections = [Detection(box, o.detection.score) for box, o in zip(moved, previous) if box is not None]
             else:
                 detections = stages.tracker.carry(frame.timestamp_ns)
-            previous_grey = whole_grey
-            if live is not None and whole_grey is not None:
-                live.offer(rect.left, whole_grey, frame.index)
+            previous_grey = left_grey
+            if live is not None:
+                live.offer(rect.left, left_grey, frame.index)
             t3 = clock()
             if dcfg.region == "full":
                 disparity = stages.matcher(left_grey, right_grey)

@@ -136,13 +136,13 @@ class DisparityMatcher:
             mode=_SGBM_MODES[config.mode],
         )
 
-    def __call__(self, left_grey: GreyImage, right_grey: GreyImage) -> Disparity:
-        left, right = np.asarray(left_grey), np.asarray(right_grey)
-        return Disparity(_to_pixels(KERNELS.timed("disparity", self._matcher.compute, left, right)))
+    def __call__(self, left_grey: np.ndarray, right_grey: GreyImage) -> Disparity:
+        right = np.asarray(right_grey)
+        return Disparity(_to_pixels(KERNELS.timed("disparity", self._matcher.compute, left_grey, right)))
 
     def regions(
         self,
-        left_grey: GreyImage,
+        left_grey: np.ndarray,
         right_grey: GreyImage,
         boxes: list[tuple[float, float, float, float]],
         into: Disparity | None = None,
@@ -180,7 +180,7 @@ class DisparityMatcher:
         return Disparity(values, coverage=min(1.0, coverage + into.coverage), dense=into.dense)
 
     @staticmethod
-    def _match(left_grey: GreyImage, right_grey: GreyImage, win: Window) -> np.ndarray:
+    def _match(left_grey: np.ndarray, right_grey: GreyImage, win: Window) -> np.ndarray:
         """Disparity in pixels of the window's padded box, NaN where invalid."""
         rows = slice(win.r0, win.r1)
         left = np.ascontiguousarray(left_grey[rows, win.s0 : win.e1])
@@ -233,13 +233,13 @@ class DisparityMatcher:
             self._narrow[span] = self._create(span)
         return self._narrow[span], low, span
 
-    def dense(self, left_grey: GreyImage, right_grey: GreyImage, scale: float) -> Disparity:
+    def dense(self, left_grey: np.ndarray, right_grey: GreyImage, scale: float) -> Disparity:
         """A full-frame map at `scale` of the resolution (for viewing), upsampled back to full size."""
         if scale >= 1.0:
             return self(left_grey, right_grey)
         small = [
             KERNELS.timed("disparity", cv2.resize, g, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-            for g in (np.asarray(left_grey), np.asarray(right_grey))
+            for g in (left_grey, np.asarray(right_grey))
         ]
         raw = KERNELS.timed("disparity", self._small_matcher(scale).compute, *small)
         values: np.ndarray = KERNELS.timed(

@@ -80,7 +80,7 @@ def refine_disparity(
     box: tuple[float, float, float, float],
     d0: float,
     disparity: Disparity,
-    left_grey: GreyImage,
+    left_grey: np.ndarray,
     right_grey: GreyImage,
     config: RangingConfig,
 ) -> float:
@@ -143,7 +143,7 @@ def locate(
     disparity: Disparity,
     rig: StereoRig,
     config: RangingConfig,
-    left_grey: GreyImage | None = None,
+    left_grey: np.ndarray | None = None,
     right_grey: GreyImage | None = None,
 ) -> list[Observation]:
     """An Observation per detection, in order; `position_m` None when the box cannot be ranged.
@@ -160,7 +160,7 @@ def locate_with_rejects(
     disparity: Disparity,
     rig: StereoRig,
     config: RangingConfig,
-    left_grey: GreyImage | None = None,
+    left_grey: np.ndarray | None = None,
     right_grey: GreyImage | None = None,
 ) -> tuple[list[Observation], list[Observation]]:
     """(`locate`'s observations, the ranged boxes it left out for their implied height), each in

@@ -104,11 +104,10 @@ class RemappedGrey:
 @dataclass(frozen=True, slots=True, eq=False)
 class Rectified:
     """A pair as the pipeline uses it: `frame` as read (its index, times, raw images), `left` the
-    rectified left image (BGR HxWx3); `left_grey` and `right_grey` both in grey, computed where read."""
+    rectified left image (BGR HxWx3), `right_grey` the rectified right one in grey, computed where read."""
 
     frame: StereoFrame
     left: np.ndarray
-    left_grey: RemappedGrey
     right_grey: RemappedGrey
 
 
@@ -117,14 +116,13 @@ Maps = tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 def prepare_pair(frame: StereoFrame, maps: Maps | None) -> Rectified:
     """`frame` for the pipeline: its left image rectified whole (the detector, the flow and the
-    outputs see all of it) and converted to grey where read; its right one as grey rectified only
-    where the matcher and the ranging read it (`RemappedGrey`). `maps` None, or a frame rectified
-    already: nothing remapped."""
+    outputs see all of it), its right one as grey rectified only where the matcher and the
+    ranging read it (`RemappedGrey`). `maps` None, or a frame rectified already: nothing remapped."""
     if maps is None or frame.rectified:
-        return Rectified(frame, frame.left, RemappedGrey(frame.left), RemappedGrey(frame.right))
+        return Rectified(frame, frame.left, RemappedGrey(frame.right))
     (lx, ly), right_maps = maps
     left = KERNELS.timed("remap", cv2.remap, frame.left, lx, ly, cv2.INTER_LINEAR)
-    return Rectified(frame, left, RemappedGrey(left), RemappedGrey(frame.right, right_maps))
+    return Rectified(frame, left, RemappedGrey(frame.right, right_maps))
 
 
 def remap_pair(frame: StereoFrame, maps: Maps) -> StereoFrame:
