@@ -185,17 +185,27 @@ class Disparity:
         return self._values
 
     def region(self, rows: slice, cols: slice) -> np.ndarray:
-        """`values_px[rows, cols]` (two slices of step 1); of a patch map, made from its patches."""
+        """`values_px[rows, cols]` (two slices of step 1). Of a patch map: a view of the patch on top
+        there when it holds the whole region (a box's own, as the ranging reads it), else made from
+        the patches it meets."""
         if self._values is not None:
             return self._values[rows, cols]
         r0, r1, _ = rows.indices(self.shape[0])
         c0, c1, _ = cols.indices(self.shape[1])
+        met = [
+            (top, left, values)
+            for top, left, values in self._patches
+            if top < r1 and r0 < top + values.shape[0] and left < c1 and c0 < left + values.shape[1]
+        ]
+        if met:
+            top, left, values = met[-1]
+            if top <= r0 and r1 <= top + values.shape[0] and left <= c0 and c1 <= left + values.shape[1]:
+                return values[r0 - top : r1 - top, c0 - left : c1 - left]
         out = np.full((max(0, r1 - r0), max(0, c1 - c0)), np.nan, np.float32)
-        for top, left, values in self._patches:
+        for top, left, values in met:
             a0, a1 = max(r0, top), min(r1, top + values.shape[0])
             b0, b1 = max(c0, left), min(c1, left + values.shape[1])
-            if a0 < a1 and b0 < b1:
-                out[a0 - r0 : a1 - r0, b0 - c0 : b1 - c0] = values[a0 - top : a1 - top, b0 - left : b1 - left]
+            out[a0 - r0 : a1 - r0, b0 - c0 : b1 - c0] = values[a0 - top : a1 - top, b0 - left : b1 - left]
         return out
 
 
